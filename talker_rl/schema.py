@@ -1,0 +1,140 @@
+"""The TensorDict key contract of talker_rl.
+
+Every env wrapper, transform, policy and loss takes its keys as constructor
+arguments; the defaults live here and only here. The VLA keys of torchrl
+(:mod:`torchrl.data.vla.schema`) are re-exported unchanged so that talker_rl
+data is readable by torchrl's VLA transforms, policies and losses.
+
+Shapes below omit the batch dimensions. ``A`` is the number of arms, ``K`` the
+number of task objects (padded with a mask where it varies), ``T`` the number
+of tools.
+"""
+from __future__ import annotations
+
+from tensordict.utils import NestedKey
+from torchrl.data.vla.schema import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    ACTION_TOKENS_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    OBSERVATION_KEY,
+    STATE_KEY,
+    VLA_ACTION_KEY,
+    validate_vla_tensordict,
+)
+
+__all__ = [
+    # torchrl VLA schema
+    "OBSERVATION_KEY",
+    "IMAGE_KEY",
+    "STATE_KEY",
+    "INSTRUCTION_KEY",
+    "ACTION_KEY",
+    "VLA_ACTION_KEY",
+    "ACTION_CHUNK_KEY",
+    "ACTION_IS_PAD_KEY",
+    "ACTION_TOKENS_KEY",
+    "validate_vla_tensordict",
+    # environment outputs
+    "DEPTH_KEY",
+    "SEGMENTATION_KEY",
+    "CAMERA_KEY",
+    "INTRINSICS_KEY",
+    "EXTRINSICS_KEY",
+    "ROBOT_KEY",
+    "EEF_POS_KEY",
+    "GRIPPER_OPEN_KEY",
+    "PRIVILEGED_KEY",
+    "OBJECT_POS_KEY",
+    "OBJECT_IDS_KEY",
+    "OBJECT_NAMES_KEY",
+    "SUCCESS_KEY",
+    "REWARD_KEY",
+    "DONE_KEY",
+    "TERMINATED_KEY",
+    "TRUNCATED_KEY",
+    # evidence
+    "EVIDENCE_KEY",
+    "KEYFRAME_KEY",
+    "GRIPPER_UV_KEY",
+    "GRIPPER_VISIBLE_KEY",
+    "GRIPPER_DEPTH_KEY",
+    "OBJECTS_UV_KEY",
+    "OBJECTS_DEPTH_KEY",
+    "OBJECTS_SCORE_KEY",
+    "OBJECTS_SOURCE_KEY",
+    "OBJECTS_MASK_KEY",
+    "CAPTION_KEY",
+    "TOOL_CALLS_KEY",
+    "SOURCE_NONE",
+    "SOURCE_DETECTOR",
+    "SOURCE_VLM",
+]
+
+# -- Environment outputs ------------------------------------------------------
+#: Metric depth of the evidence camera, float32 ``[1, H, W]``, metres (sim only).
+DEPTH_KEY: NestedKey = (OBSERVATION_KEY, "depth")
+#: Instance segmentation, int64 ``[1, H, W]``: the MuJoCo body id of the geom
+#: seen at each pixel (all geoms of a task object carry the object's body id),
+#: ``-1`` where no geom is seen. Privileged, sim only.
+SEGMENTATION_KEY: NestedKey = (OBSERVATION_KEY, "segmentation")
+CAMERA_KEY: NestedKey = "camera"
+#: Pinhole intrinsics K, float32 ``[3, 3]``, pixels, OpenCV convention (pixel
+#: centres at integer coordinates, u = column, v = row of the upright image).
+INTRINSICS_KEY: NestedKey = (CAMERA_KEY, "intrinsics")
+#: World -> camera transform, float32 ``[4, 4]``, OpenCV axes (x right, y down,
+#: z forward).
+EXTRINSICS_KEY: NestedKey = (CAMERA_KEY, "extrinsics")
+ROBOT_KEY: NestedKey = "robot"
+#: End-effector world positions, float32 ``[A, 3]``, one row per arm.
+EEF_POS_KEY: NestedKey = (ROBOT_KEY, "eef_pos")
+#: Gripper open state per arm, bool ``[A]``.
+GRIPPER_OPEN_KEY: NestedKey = (ROBOT_KEY, "gripper_open")
+PRIVILEGED_KEY: NestedKey = "privileged"
+#: Task objects' world positions, float32 ``[K, 3]``.
+OBJECT_POS_KEY: NestedKey = (PRIVILEGED_KEY, "object_pos")
+#: Task objects' instance ids in the segmentation, int64 ``[K]``.
+OBJECT_IDS_KEY: NestedKey = (PRIVILEGED_KEY, "object_ids")
+#: Task objects' names, one str per slot (NonTensorStack ``[K]``), aligned with
+#: the ids. Kept at the root rather than under ``"privileged"``: torchrl 0.14.1's
+#: ParallelEnv turns a sub-tensordict holding non-tensor data into a lazy stack
+#: that its step_mdp cannot copy (``'TensorDict' object has no attribute 'stack_dim'``).
+OBJECT_NAMES_KEY: NestedKey = "object_names"
+#: Sparse task success, bool ``[1]`` (read under ``"next"`` after a step).
+SUCCESS_KEY: NestedKey = "success"
+REWARD_KEY: NestedKey = "reward"
+DONE_KEY: NestedKey = "done"
+TERMINATED_KEY: NestedKey = "terminated"
+TRUNCATED_KEY: NestedKey = "truncated"
+
+# -- Evidence (written by talker_rl.transforms) -------------------------------
+EVIDENCE_KEY: NestedKey = "evidence"
+#: Tools ran this step, bool ``[1]``.
+KEYFRAME_KEY: NestedKey = (EVIDENCE_KEY, "keyframe")
+#: Gripper pixel per arm, float32 ``[A, 2]`` (u = column, v = row).
+GRIPPER_UV_KEY: NestedKey = (EVIDENCE_KEY, "gripper", "uv")
+#: Gripper in front of the camera and inside the image, bool ``[A]``.
+GRIPPER_VISIBLE_KEY: NestedKey = (EVIDENCE_KEY, "gripper", "visible")
+#: Normalised relative depth at the gripper, float32 ``[A]``, 1 = near.
+GRIPPER_DEPTH_KEY: NestedKey = (EVIDENCE_KEY, "gripper", "depth")
+#: Object centroids, float32 ``[K, 2]``.
+OBJECTS_UV_KEY: NestedKey = (EVIDENCE_KEY, "objects", "uv")
+#: Normalised relative depth at the objects, float32 ``[K]``.
+OBJECTS_DEPTH_KEY: NestedKey = (EVIDENCE_KEY, "objects", "depth")
+#: Localisation confidence in [0, 1], float32 ``[K]``.
+OBJECTS_SCORE_KEY: NestedKey = (EVIDENCE_KEY, "objects", "score")
+#: Which tool localised the object, int64 ``[K]`` (see ``SOURCE_*``).
+OBJECTS_SOURCE_KEY: NestedKey = (EVIDENCE_KEY, "objects", "source")
+#: Object slot in use, bool ``[K]``.
+OBJECTS_MASK_KEY: NestedKey = (EVIDENCE_KEY, "objects", "mask")
+#: ``"<spatial>...</spatial>"`` or ``""`` where nothing is injected (NonTensor).
+CAPTION_KEY: NestedKey = (EVIDENCE_KEY, "caption")
+#: Cumulative calls per tool this episode, int64 ``[T]``.
+TOOL_CALLS_KEY: NestedKey = (EVIDENCE_KEY, "tool_calls")
+
+#: Source codes of ``OBJECTS_SOURCE_KEY``.
+SOURCE_NONE: int = 0
+SOURCE_DETECTOR: int = 1
+SOURCE_VLM: int = 2

@@ -1,0 +1,4 @@
+"""Small envs and model factories for tests and tutorials (importable by users)."""
+from talker_rl.testing._point_env import PointTabletopEnv
+
+__all__ = ["PointTabletopEnv"]

@@ -1,0 +1,84 @@
+"""A tiny MuJoCo scene with the full key contract, for fast tests of transforms."""
+from __future__ import annotations
+
+import numpy as np
+
+from talker_rl.envs._base import MujocoTaskEnv
+
+__all__ = ["PointTabletopEnv"]
+
+_XML = """
+<mujoco model="point_tabletop">
+  <option timestep="0.01"/>
+  <visual><global offwidth="256" offheight="256"/></visual>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1"/>
+    <camera name="front" pos="0 -0.9 0.9" xyaxes="1 0 0 0 0.707 0.707" fovy="50"/>
+    <geom name="table" type="box" size="0.5 0.5 0.02" pos="0 0 -0.02" rgba="0.6 0.6 0.6 1"/>
+    <body name="gripper" mocap="true" pos="0 0 0.3">
+      <geom name="gripper_geom" type="sphere" size="0.03" rgba="0.1 0.1 0.9 1" contype="0" conaffinity="0"/>
+      <site name="grip_site" size="0.005"/>
+    </body>
+    <body name="cube" pos="0.1 0.1 0.03">
+      <geom name="cube_geom" type="box" size="0.03 0.03 0.03" rgba="0.9 0.1 0.1 1" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+class PointTabletopEnv(MujocoTaskEnv):
+    """A mocap "gripper" sphere that moves by ``action[:3] * 0.05`` m per step
+    over a table with one red cube; ``action[3] > 0`` closes the gripper.
+    Success when the gripper is within 3 cm of the cube. Physics-free (mocap
+    only), so it runs at thousands of steps per second; made for tests.
+    """
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        import mujoco
+
+        self.mj_model = mujoco.MjModel.from_xml_string(_XML)
+        self.mj_data = mujoco.MjData(self.mj_model)
+        self._cube = self.mj_model.body("cube").id
+        self._closed = False
+        self._build_specs(action_low=-1.0, action_high=1.0, action_dim=4, state_dim=4, num_arms=1)
+
+    camera_name = "front"
+    instruction = "pick up the red cube"
+    object_names = ["red cube"]
+
+    def _forward(self) -> None:
+        import mujoco
+
+        mujoco.mj_forward(self.mj_model, self.mj_data)
+
+    def _sim_reset(self, rng: np.random.Generator) -> None:
+        self.mj_data.mocap_pos[0] = [*rng.uniform(-0.2, 0.2, size=2), 0.3]
+        self.mj_model.body_pos[self._cube] = [*rng.uniform(-0.25, 0.25, size=2), 0.03]
+        self._closed = False
+        self._forward()
+
+    def _sim_step(self, action: np.ndarray) -> None:
+        pos = self.mj_data.mocap_pos[0] + 0.05 * action[:3]
+        self.mj_data.mocap_pos[0] = np.clip(pos, [-0.5, -0.5, 0.03], [0.5, 0.5, 0.6])
+        self._closed = bool(action[3] > 0)
+        self._forward()
+
+    def _sim_success(self) -> bool:
+        return bool(np.linalg.norm(self._sim_eef_pos()[0] - self._sim_object_pos()[0]) < 0.03)
+
+    def _sim_state(self) -> np.ndarray:
+        return np.append(self.mj_data.mocap_pos[0], float(self._closed))
+
+    def _sim_eef_pos(self) -> np.ndarray:
+        return self.mj_data.mocap_pos[:1].copy()
+
+    def _sim_gripper_open(self) -> np.ndarray:
+        return np.array([not self._closed])
+
+    def _sim_object_pos(self) -> np.ndarray:
+        return self.mj_data.xpos[[self._cube]].copy()
+
+    def _sim_object_ids(self) -> np.ndarray:
+        return np.array([self._cube])
