@@ -6,7 +6,7 @@ __all__ = ["make_env", "available_envs", "DEFAULT_ENV"]
 #: The env of the quickstart and of every CLI command's default.
 DEFAULT_ENV = "robosuite:Lift"
 
-_FAMILIES = ("robosuite", "g1-tabletop", "metaworld")
+_FAMILIES = ("robosuite", "g1-tabletop", "metaworld", "testing")
 
 
 def available_envs() -> list[str]:
@@ -19,12 +19,14 @@ def available_envs() -> list[str]:
         [f"robosuite:{task}" for task in ROBOSUITE_TASKS]
         + [f"g1-tabletop:{task}" for task in TABLETOP_TASKS]
         + [f"metaworld:{task}" for task in METAWORLD_TASKS]
+        + ["testing:point"]
     )
 
 
 def make_env(name: str, **kwargs):
     """Build an env from its name, e.g. ``"robosuite:Lift"``, ``"g1-tabletop:pick-place"``,
-    ``"metaworld:pick-place-v3"``; ``kwargs`` go to the env's constructor.
+    ``"metaworld:pick-place-v3"``, or ``"testing:point"`` (a tiny
+    physics-free scene for tests and tutorials); ``kwargs`` go to the env's constructor.
 
     Raises:
         ValueError: for an unknown family or task (the message lists the names).
@@ -42,6 +44,10 @@ def make_env(name: str, **kwargs):
         from talker_rl.envs._metaworld import MetaWorldEnv
 
         return MetaWorldEnv(task, **kwargs)
+    if family == "testing" and task == "point":
+        from talker_rl.testing import PointTabletopEnv
+
+        return PointTabletopEnv(**kwargs)
     raise ValueError(
         f"Unknown env name {name!r}: expected 'family:task' with family in {list(_FAMILIES)}. "
         f"Available: {available_envs()}."

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from talker_rl.envs._base import MujocoTaskEnv
+from talker_rl.envs.experts._base import ScriptedExpert
 
-__all__ = ["PointTabletopEnv"]
+__all__ = ["PointTabletopEnv", "PointTabletopExpert"]
 
 _XML = """
 <mujoco model="point_tabletop">
@@ -25,6 +27,9 @@ _XML = """
   </worldbody>
 </mujoco>
 """
+
+
+POINT_TASKS = ("reach",)
 
 
 class PointTabletopEnv(MujocoTaskEnv):
@@ -82,3 +87,15 @@ class PointTabletopEnv(MujocoTaskEnv):
 
     def _sim_object_ids(self) -> np.ndarray:
         return np.array([self._cube])
+
+
+class PointTabletopExpert(ScriptedExpert):
+    """Moves the point gripper straight to the cube (success within ~10 steps)."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, tensordict) -> torch.Tensor:
+        error = self.env._sim_object_pos()[0] - self.env._sim_eef_pos()[0]
+        move = np.clip(error / 0.05, -1.0, 1.0)
+        return torch.as_tensor(np.append(move, 1.0), dtype=torch.float32)

@@ -32,6 +32,10 @@ def make_expert(env, **kwargs) -> ScriptedExpert:
     Raises:
         TypeError: when no expert exists for the env's type.
     """
+    from talker_rl.testing import PointTabletopEnv, PointTabletopExpert
+
+    if isinstance(env, PointTabletopEnv):
+        return PointTabletopExpert(env, **kwargs)
     from talker_rl.envs import MetaWorldEnv, MJCFTabletopEnv, RobosuiteEnv
 
     if isinstance(env, RobosuiteEnv):

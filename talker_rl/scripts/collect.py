@@ -1,0 +1,143 @@
+"""``talker-rl collect``: scripted demonstrations on disk, resumable.
+
+Reads top to bottom: the arguments, then :func:`collect`, which plays episode
+``i`` with seed ``seed + i`` using the env's scripted expert, stores it
+atomically, logs its success and length, and finally consolidates every episode
+into a TorchRL replay-buffer storage that :func:`talker_rl.data.load_demos`
+loads in one call. Started again on the same ``--out``, it plays only the
+episodes that are missing.
+
+Metrics (logged per episode through a TorchRL logger, step = episode index):
+    ``success``: 1.0 when the episode reached the task's success condition.
+    ``steps``: env steps played (up to the env's ``max_episode_steps``).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from talker_rl.envs._registry import DEFAULT_ENV
+
+__all__ = ["CollectConfig", "collect", "add_arguments"]
+
+
+@dataclass
+class CollectConfig:
+    """Arguments of ``talker-rl collect``."""
+
+    env: str = DEFAULT_ENV
+    """env name as family:task (see `talker-rl envs`)"""
+    episodes: int = 10
+    """number of episodes the output directory must hold"""
+    out: str = ""
+    """output directory (default: demos/<env name>)"""
+    seed: int = 0
+    """base seed: episode i is played with seed + i"""
+    image_size: int = 96
+    """height and width of the evidence camera images"""
+    max_steps: int = 0
+    """episode step limit (0: the env's default)"""
+    videos: int = 1
+    """how many episodes (the first ones) to also save as MP4 under <out>/videos"""
+    logger: Literal["csv", "tensorboard", "none"] = "csv"
+    """TorchRL logger for per-episode metrics (written under <out>/logs)"""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}.")
+        if self.image_size < 16:
+            raise ValueError(f"image_size must be >= 16 pixels, got {self.image_size}.")
+        if self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0 (0 = env default), got {self.max_steps}.")
+        if self.videos < 0:
+            raise ValueError(f"videos must be >= 0, got {self.videos}.")
+        if not self.out:
+            self.out = str(Path("demos") / self.env.replace(":", "-").replace("/", "-"))
+
+
+def _make_logger(kind: str, out: Path):
+    if kind == "none":
+        return None
+    if kind == "tensorboard":
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        return TensorboardLogger(exp_name="collect", log_dir=str(out / "logs"))
+    from torchrl.record.loggers.csv import CSVLogger
+
+    return CSVLogger(exp_name="collect", log_dir=str(out / "logs"))
+
+
+def collect(config: CollectConfig, *, progress: bool = True) -> dict:
+    """Play and store the missing episodes of ``config.out``; return a summary.
+
+    Returns:
+        ``{"out", "episodes", "new_episodes", "success_rate", "steps", "videos", "seconds"}``.
+    """
+    from tqdm.auto import tqdm
+
+    from talker_rl.data import DemoWriter
+    from talker_rl.envs import make_env
+    from talker_rl.envs.experts import make_expert
+    from talker_rl.viz import write_video
+    from talker_rl import schema
+
+    out = Path(config.out)
+    writer = DemoWriter(out, env_name=config.env, seed=config.seed)
+    env_kwargs = {"image_size": config.image_size}
+    if config.max_steps:
+        env_kwargs["max_episode_steps"] = config.max_steps
+    env = make_env(config.env, **env_kwargs)
+    expert = make_expert(env)
+    logger = _make_logger(config.logger, out)
+    if logger is not None:
+        logger.log_hparams(asdict(config))
+    done = set(writer.completed())
+    todo = [i for i in range(config.episodes) if i not in done]
+    start = time.perf_counter()
+    videos = []
+    try:
+        bar = tqdm(todo, desc=f"collect {config.env}", unit="episode", disable=not progress)
+        for index in bar:
+            env.set_seed(writer.episode_seed(index))
+            with torch.no_grad():
+                trajectory = env.rollout(
+                    env.max_episode_steps, policy=expert, break_when_any_done=True
+                )
+            record = writer.write_episode(index, trajectory)
+            if logger is not None:
+                logger.log_scalar("success", float(record.success), step=index)
+                logger.log_scalar("steps", float(record.steps), step=index)
+            if index < config.videos:
+                frames = torch.cat(
+                    [
+                        trajectory.get(schema.IMAGE_KEY),
+                        trajectory.get(("next", *schema.IMAGE_KEY))[-1:],
+                    ]
+                )
+                videos.append(str(write_video(frames, out / "videos" / f"ep_{index:06d}.mp4", scale=2)))
+            successes = [r.success for r in writer.records()]
+            bar.set_postfix(success=f"{sum(successes)}/{len(successes)}")
+    finally:
+        env.close()
+    writer.consolidate()
+    records = [r for r in writer.records() if r.index < config.episodes]
+    return {
+        "out": str(out),
+        "episodes": len(records),
+        "new_episodes": len(todo),
+        "success_rate": sum(r.success for r in records) / max(len(records), 1),
+        "steps": sum(r.steps for r in records),
+        "videos": videos,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from talker_rl.scripts._args import add_dataclass_arguments
+
+    add_dataclass_arguments(parser, CollectConfig)
