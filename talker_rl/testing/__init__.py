@@ -1,4 +1,22 @@
-"""Small envs and model factories for tests and tutorials (importable by users)."""
-from talker_rl.testing._point_env import PointTabletopEnv, PointTabletopExpert
+"""Small envs and model factories for tests and tutorials (importable by users).
 
-__all__ = ["PointTabletopEnv", "PointTabletopExpert"]
+The tiny-model factories build random-weight transformers models from configs
+(nothing is downloaded) and save them to a directory that the real backends of
+:mod:`talker_rl.tools` load offline.
+"""
+from talker_rl.testing._point_env import PointTabletopEnv, PointTabletopExpert
+from talker_rl.testing._tiny_models import (
+    make_tiny_depth_anything,
+    make_tiny_grounding_dino,
+    make_tiny_owlv2,
+    make_tiny_qwen2_5_vl,
+)
+
+__all__ = [
+    "PointTabletopEnv",
+    "PointTabletopExpert",
+    "make_tiny_depth_anything",
+    "make_tiny_grounding_dino",
+    "make_tiny_owlv2",
+    "make_tiny_qwen2_5_vl",
+]

@@ -164,7 +164,7 @@ def make_tiny_owlv2(directory, *, seed: int = 0) -> Path:
     Examples:
         >>> import tempfile
         >>> path = make_tiny_owlv2(tempfile.mkdtemp())
-        >>> (path / "preprocessor_config.json").exists()
+        >>> (path / "processor_config.json").exists()
         True
     """
     from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2Processor

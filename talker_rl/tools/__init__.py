@@ -30,6 +30,7 @@ __all__ = [
     "OWLv2Detector",
     "TransformersVLMLocator",
     "LOCATOR_PROMPT",
+    "LocatorPrompt",
     "parse_locator_answer",
 ]
 
@@ -43,6 +44,7 @@ _LAZY = {
     "OWLv2Detector": "talker_rl.tools._hf_detection",
     "TransformersVLMLocator": "talker_rl.tools._hf_vlm",
     "LOCATOR_PROMPT": "talker_rl.tools._hf_vlm",
+    "LocatorPrompt": "talker_rl.tools._hf_vlm",
     "parse_locator_answer": "talker_rl.tools._hf_vlm",
 }
 
