@@ -158,9 +158,9 @@ class MujocoCamera:
         # The offscreen framebuffer must hold the image.
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
-        self._renderer = mujoco.Renderer(model, self.height, self.width)
-        _OPEN_CAMERAS.add(self)
-        _register_atexit_once()
+        # The GL renderer is made on the first render() call: geometry alone
+        # (K, extrinsics) needs no GL context, e.g. for envs with render=False.
+        self._renderer = None
         if geom_instance is None:
             geom_instance = np.asarray(model.geom_bodyid, dtype=np.int64)
         # index -1 (no geom) maps to -1 through the appended entry
@@ -172,11 +172,21 @@ class MujocoCamera:
     def extrinsics(self, data) -> np.ndarray:
         return camera_extrinsics(data, self.camera_id)
 
+    def _get_renderer(self):
+        if self._renderer is None:
+            import mujoco
+
+            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            _OPEN_CAMERAS.add(self)
+            _register_atexit_once()
+        return self._renderer
+
     def _scene(self, data) -> None:
         import mujoco
 
-        self._renderer.update_scene(data, camera=self.camera_id)
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
+        renderer = self._get_renderer()
+        renderer.update_scene(data, camera=self.camera_id)
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
 
     def render(
         self, data, *, rgb: bool = True, depth: bool = True, segmentation: bool = True
@@ -184,7 +194,7 @@ class MujocoCamera:
         """Render the requested images: ``rgb`` uint8 ``[H, W, 3]``, ``depth``
         float32 ``[H, W]`` (metres), ``segmentation`` int64 ``[H, W]``."""
         out: dict[str, np.ndarray] = {}
-        renderer = self._renderer
+        renderer = self._get_renderer()
         if rgb:
             self._scene(data)
             out["rgb"] = renderer.render().copy()

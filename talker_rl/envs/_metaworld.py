@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from talker_rl.envs._base import MujocoTaskEnv
-from talker_rl.envs._camera import camera_extrinsics, camera_intrinsics
 
 __all__ = [
     "METAWORLD_TASKS",
@@ -87,8 +86,8 @@ METAWORLD_INSTRUCTIONS: dict[str, str] = {
     "push-v3": "push the puck to the goal",
     "push-wall-v3": "push the puck around the wall to the goal",
     "push-back-v3": "pull the puck back to the goal",
-    "reach-v3": "move the gripper to the goal position above the puck",
-    "reach-wall-v3": "reach over the wall to the goal position beyond the puck",
+    "reach-v3": "reach the goal position with the gripper and leave the puck where it is",
+    "reach-wall-v3": "reach over the wall to the goal position and leave the puck where it is",
     "shelf-place-v3": "pick up the blue block and place it on the shelf",
     "sweep-into-v3": "sweep the puck into the hole",
     "sweep-v3": "sweep the block off the edge of the table",
@@ -144,9 +143,9 @@ METAWORLD_OBJECTS: dict[str, tuple[_ObjectSpec, ...]] = {
     "handle-pull-side-v3": (_ObjectSpec("handle", "handle_link"),),
     "handle-pull-v3": (_ObjectSpec("handle", "handle_link"),),
     "lever-pull-v3": (_ObjectSpec("lever", "lever_link1"),),
-    "pick-place-wall-v3": (_ObjectSpec("puck", "obj"),),
+    "pick-place-wall-v3": (_ObjectSpec("red puck", "obj"),),
     "pick-out-of-hole-v3": (_ObjectSpec("red block", "obj"),),
-    "pick-place-v3": (_ObjectSpec("puck", "obj"),),
+    "pick-place-v3": (_ObjectSpec("red puck", "obj"),),
     "plate-slide-v3": (_ObjectSpec("puck", "puck_channel/"),),
     "plate-slide-side-v3": (_ObjectSpec("puck", "puck_channel/"),),
     "plate-slide-back-v3": (_ObjectSpec("puck", "puck_channel/"),),
@@ -156,11 +155,11 @@ METAWORLD_OBJECTS: dict[str, tuple[_ObjectSpec, ...]] = {
     "soccer-v3": (_ObjectSpec("soccer ball", "soccer_ball1"),),
     "stick-push-v3": (_ObjectSpec("stick", "stick/"), _ObjectSpec("thermos", "object/")),
     "stick-pull-v3": (_ObjectSpec("stick", "stick/"), _ObjectSpec("thermos", "object/")),
-    "push-v3": (_ObjectSpec("puck", "obj"),),
-    "push-wall-v3": (_ObjectSpec("puck", "obj"),),
+    "push-v3": (_ObjectSpec("red puck", "obj"),),
+    "push-wall-v3": (_ObjectSpec("red puck", "obj"),),
     "push-back-v3": (_ObjectSpec("puck", "obj"),),
-    "reach-v3": (_ObjectSpec("puck", "obj"),),
-    "reach-wall-v3": (_ObjectSpec("puck", "obj"),),
+    "reach-v3": (_ObjectSpec("red puck", "obj"),),
+    "reach-wall-v3": (_ObjectSpec("red puck", "obj"),),
     "shelf-place-v3": (_ObjectSpec("blue block", "obj"),),
     "sweep-into-v3": (_ObjectSpec("puck", "obj"),),
     "sweep-v3": (_ObjectSpec("block", "obj/"),),
@@ -173,6 +172,8 @@ METAWORLD_OBJECTS: dict[str, tuple[_ObjectSpec, ...]] = {
 #: open, 0.45 closed on the pick-place puck, 0.30 closed on nothing.
 GRIPPER_OPEN_THRESHOLD: float = 0.85
 
+_DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0])
+
 #: Bodies of the gripper: the subtree of this body (hand, claws and pads).
 _GRIPPER_ROOT = "hand"
 
@@ -182,7 +183,9 @@ def _find_body(model, spec: str, task: str) -> int:
 
     if spec.endswith("/"):
         parent = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, spec[:-1])
-        children = [b for b in range(model.nbody) if b != parent and model.body_parentid[b] == parent]
+        children = [
+            b for b in range(model.nbody) if b != parent and model.body_parentid[b] == parent
+        ]
         body = children[0] if parent >= 0 and children else -1
     else:
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, spec)
@@ -211,8 +214,9 @@ def _subtree(model, root: int) -> list[int]:
 
 
 def _reference_color(model, body: int) -> np.ndarray:
-    """Area-free mean albedo (RGB in [0, 1]) of the visible geoms of a body's subtree:
-    the material (or geom) rgba times the mean texel of its RGB texture."""
+    """Mean albedo (RGB in [0, 1]) of the opaque visible geoms of a body's subtree,
+    weighted by geom size: the rgba MuJoCo draws them with times the mean texel
+    of their RGB texture (unlit, so rendered pixels are darker or brighter)."""
     import mujoco
 
     bodies = set(_subtree(model, body))
@@ -221,7 +225,11 @@ def _reference_color(model, body: int) -> np.ndarray:
         if int(model.geom_bodyid[geom]) not in bodies or model.geom_group[geom] > 2:
             continue
         material = int(model.geom_matid[geom])
-        rgba = model.mat_rgba[material] if material >= 0 else model.geom_rgba[geom]
+        rgba = np.asarray(model.geom_rgba[geom], dtype=np.float64)
+        # MuJoCo's visualiser takes the material's rgba only where the geom's
+        # own rgba was left at its default; the texture modulates either.
+        if material >= 0 and np.allclose(rgba, _DEFAULT_GEOM_RGBA):
+            rgba = np.asarray(model.mat_rgba[material], dtype=np.float64)
         if rgba[3] < 0.5:  # glass and other see-through parts
             continue
         rgb = np.asarray(rgba[:3], dtype=np.float64)
@@ -235,22 +243,6 @@ def _reference_color(model, body: int) -> np.ndarray:
         return np.full(3, np.nan)
     weights = np.asarray(weights)
     return (np.asarray(colors) * weights[:, None]).sum(0) / weights.sum()
-
-
-class _GeometryCamera:
-    """K and E of a model camera without a renderer (``render=False``)."""
-
-    def __init__(self, model, camera_id: int, height: int, width: int) -> None:
-        self.model, self.camera_id, self.height, self.width = model, camera_id, height, width
-
-    def intrinsics(self) -> np.ndarray:
-        return camera_intrinsics(self.model, self.camera_id, self.height, self.width)
-
-    def extrinsics(self, data) -> np.ndarray:
-        return camera_extrinsics(data, self.camera_id)
-
-    def close(self) -> None:
-        pass
 
 
 class MetaWorldEnv(MujocoTaskEnv):
@@ -271,8 +263,9 @@ class MetaWorldEnv(MujocoTaskEnv):
       ``[0:3]`` hand position, ``[3]`` claw opening in [0, 1], ``[4:18]`` object
       positions and quaternions (``(pos, quat)`` per object, zero padded),
       ``[18:36]`` the same 18 values of the previous step, ``[36:39]`` the goal.
-    * ``("robot", "eef_pos")`` ``[1, 3]``: the tool centre point (midway
-      between the finger pads, ``env.tcp_center``).
+    * ``("robot", "eef_pos")`` ``[1, 3]``: the tool centre point, midway
+      between the two fingertip sites (metaworld's ``env.tcp_center``), about
+      4.5 cm below the hand body position ``state[0:3]``.
     * ``("robot", "gripper_open")`` ``[1]``: ``state[3] > GRIPPER_OPEN_THRESHOLD``.
     * ``("privileged", ...)``: the task objects of :data:`METAWORLD_OBJECTS`
       (positions from ``env._get_pos_objects()``, ids = their body ids in the
@@ -313,14 +306,14 @@ class MetaWorldEnv(MujocoTaskEnv):
     Examples:
         >>> from talker_rl.envs import MetaWorldEnv
         >>> env = MetaWorldEnv("pick-place-v3", image_size=64)
-        >>> env.set_seed(0)
+        >>> _ = env.set_seed(0)
         >>> td = env.reset()
         >>> td["language_instruction"]
         'pick up the puck and place it at the goal'
         >>> td["observation", "image"].shape, td["observation", "state"].shape
         (torch.Size([3, 64, 64]), torch.Size([39]))
-        >>> td["object_names"].tolist()
-        ['puck']
+        >>> list(td["object_names"])
+        ['red puck']
         >>> env.close()
     """
 
@@ -433,21 +426,6 @@ class MetaWorldEnv(MujocoTaskEnv):
     @property
     def object_names(self) -> list[str]:
         return list(self._object_names)
-
-    @property
-    def camera(self):
-        """The evidence camera; geometry only (no renderer) when ``render=False``."""
-        if self.render_rgb:
-            return super().camera
-        if self._camera is None:
-            import mujoco
-
-            height, width = self.image_size
-            camera_id = mujoco.mj_name2id(
-                self.mj_model, mujoco.mjtObj.mjOBJ_CAMERA, self._camera_name
-            )
-            self._camera = _GeometryCamera(self.mj_model, camera_id, height, width)
-        return self._camera
 
     def _sim_reset(self, rng: np.random.Generator) -> None:
         self._mw_env.seed(int(rng.integers(2**31 - 1)))

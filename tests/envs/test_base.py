@@ -107,7 +107,9 @@ def test_render_false_has_no_image_keys():
     env = PointTabletopEnv(image_size=16, render=False)
     td = env.reset()
     assert schema.IMAGE_KEY not in td.keys(True)
-    assert env._camera is None or env._camera._renderer is not None
+    # geometry is still reported, but no GL renderer was made
+    assert td.get(schema.INTRINSICS_KEY)[0, 2] == pytest.approx(7.5)
+    assert env.camera._renderer is None
     check_env_specs(env)
     env.close()
 
