@@ -1,28 +1,48 @@
 """The ``talker-rl`` command line.
 
 Subcommands:
-    collect   scripted demonstrations on disk (resumable), with an MP4 of a demo
-    envs      list the env names every command accepts
+    collect       scripted demonstrations on disk (resumable), with an MP4 of a demo
+    data-engine   annotate saved demos with evidence and captions; print the data-engine table
+    train-sft     supervised fine-tuning of the in-context policy on (annotated) demos
+    envs          list the env names every command accepts
+
+Each subcommand module under :mod:`talker_rl.scripts` exposes one config
+dataclass, ``add_arguments(parser)`` and ``run(config) -> dict``; the summary
+dict is printed as JSON.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "COMMANDS"]
+
+#: subcommand -> (module, config class, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "collect": ("talker_rl.scripts.collect", "CollectConfig", "collect scripted demonstrations"),
+    "data-engine": (
+        "talker_rl.scripts.data_engine",
+        "DataEngineConfig",
+        "annotate demos with evidence and captions, print the data-engine table",
+    ),
+    "train-sft": ("talker_rl.scripts.train_sft", "TrainSFTConfig", "supervised fine-tuning on demos"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from talker_rl.scripts import collect as collect_script
-
     parser = argparse.ArgumentParser(prog="talker-rl", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
-    collect_parser = commands.add_parser(
-        "collect", help="collect scripted demonstrations", description=collect_script.__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    collect_script.add_arguments(collect_parser)
+    for name, (module_name, _, help_text) in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        sub = commands.add_parser(
+            name,
+            help=help_text,
+            description=module.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(sub)
     commands.add_parser("envs", help="list the available env names")
     return parser
 
@@ -30,24 +50,26 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "collect":
-        from talker_rl.scripts._args import dataclass_from_namespace
-        from talker_rl.scripts.collect import CollectConfig, collect
-
-        try:
-            config = dataclass_from_namespace(CollectConfig, args)
-        except ValueError as error:
-            parser.error(str(error))
-        summary = collect(config)
-        sys.stdout.write(json.dumps(summary, indent=1) + "\n")
-        return 0
     if args.command == "envs":
         from talker_rl.envs import available_envs
 
         sys.stdout.write("\n".join(available_envs()) + "\n")
         return 0
-    parser.error(f"unknown command {args.command!r}")
-    return 2
+    from talker_rl.scripts._args import dataclass_from_namespace
+
+    module_name, config_name, _ = COMMANDS[args.command]
+    module = importlib.import_module(module_name)
+    try:
+        config = dataclass_from_namespace(getattr(module, config_name), args)
+    except ValueError as error:
+        parser.error(str(error))
+    summary = module.run(config)
+    table = summary.pop("table", None)
+    if table is not None:
+        # a report meant for people (the data-engine table) comes first, as text
+        sys.stdout.write(str(table).rstrip() + "\n\n")
+    sys.stdout.write(json.dumps(summary, indent=1, default=str) + "\n")
+    return 0
 
 
 if __name__ == "__main__":

@@ -130,7 +130,10 @@ OBJECTS_SOURCE_KEY: NestedKey = (EVIDENCE_KEY, "objects", "source")
 #: Object slot in use, bool ``[K]``.
 OBJECTS_MASK_KEY: NestedKey = (EVIDENCE_KEY, "objects", "mask")
 #: ``"<spatial>...</spatial>"`` or ``""`` where nothing is injected (NonTensor).
-CAPTION_KEY: NestedKey = (EVIDENCE_KEY, "caption")
+#: At the root, not under ``"evidence"``, for the ParallelEnv reason given at
+#: ``OBJECT_NAMES_KEY``: a string inside a sub-tensordict that also holds
+#: tensors breaks torchrl 0.14.1's step_mdp.
+CAPTION_KEY: NestedKey = "caption"
 #: Cumulative calls per tool this episode, int64 ``[T]``.
 TOOL_CALLS_KEY: NestedKey = (EVIDENCE_KEY, "tool_calls")
 

@@ -23,7 +23,7 @@ import torch
 
 from talker_rl.envs._registry import DEFAULT_ENV
 
-__all__ = ["CollectConfig", "collect", "add_arguments"]
+__all__ = ["CollectConfig", "collect", "run", "add_arguments"]
 
 
 @dataclass
@@ -135,6 +135,11 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
         "videos": videos,
         "seconds": time.perf_counter() - start,
     }
+
+
+def run(config: CollectConfig) -> dict:
+    """The command-line entry: :func:`collect` with a progress bar."""
+    return collect(config, progress=True)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
