@@ -68,6 +68,8 @@ class MujocoTaskEnv(EnvBase):
     #: MuJoCo model and data (set by subclasses).
     mj_model = None
     mj_data = None
+    #: Geom groups the camera draws (``None``: MuJoCo's default 0-2).
+    visible_geom_groups: tuple[int, ...] | None = None
 
     def __init__(
         self,
@@ -253,6 +255,7 @@ class MujocoTaskEnv(EnvBase):
                 width,
                 shadows=self.shadows,
                 geom_instance=self._geom_instance(),
+                geom_groups=self.visible_geom_groups,
             )
         return self._camera
 

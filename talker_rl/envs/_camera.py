@@ -125,6 +125,9 @@ class MujocoCamera:
         shadows (bool): render shadows (slow on a CPU rasteriser). Default False.
         geom_instance (np.ndarray | None): ``[ngeom]`` int64 lookup from geom id
             to instance id; defaults to each geom's body id.
+        geom_groups (Sequence[int] | None): the geom groups drawn (RGB, depth
+            and segmentation alike), e.g. ``(1, 2)`` to hide robosuite's
+            collision geoms of group 0. ``None``: MuJoCo's default (0-2).
 
     Raises:
         ValueError: when ``camera`` is not a camera of the model (the message
@@ -140,6 +143,7 @@ class MujocoCamera:
         *,
         shadows: bool = False,
         geom_instance: np.ndarray | None = None,
+        geom_groups=None,
     ) -> None:
         ensure_offscreen_gl()
         import mujoco
@@ -158,6 +162,14 @@ class MujocoCamera:
         # The offscreen framebuffer must hold the image.
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
+        self._scene_option = None
+        if geom_groups is not None:
+            groups = [int(g) for g in geom_groups]
+            if any(not 0 <= g < 6 for g in groups):
+                raise ValueError(f"geom_groups must hold MuJoCo geom groups 0-5, got {list(geom_groups)}.")
+            self._scene_option = mujoco.MjvOption()
+            for group in range(6):
+                self._scene_option.geomgroup[group] = int(group in groups)
         # The GL renderer is made on the first render() call: geometry alone
         # (K, extrinsics) needs no GL context, e.g. for envs with render=False.
         self._renderer = None
@@ -185,7 +197,7 @@ class MujocoCamera:
         import mujoco
 
         renderer = self._get_renderer()
-        renderer.update_scene(data, camera=self.camera_id)
+        renderer.update_scene(data, camera=self.camera_id, scene_option=self._scene_option)
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
 
     def render(

@@ -16,7 +16,6 @@ import numpy as np
 import torch
 
 from talker_rl.envs._base import MujocoTaskEnv
-from talker_rl.envs._camera import MujocoCamera, camera_extrinsics, camera_intrinsics
 
 __all__ = ["ROBOSUITE_TASKS", "ROBOSUITE_ROBOTS", "RobosuiteEnv"]
 
@@ -47,6 +46,9 @@ _PICK_PLACE = {
     "PickPlaceCan": ("Can", 3, "can", "bottom right bin"),
 }
 
+# Ready pose of the G1 arms (radians), replacing robosuite-models' default.
+_G1_READY_POSE = {"shoulder_pitch_joint": -1.0, "elbow_pitch_joint": 0.9}
+
 _DEFAULT_MAX_STEPS = {"Lift": 200, "Stack": 300}
 _PICK_PLACE_MAX_STEPS = 400
 
@@ -59,49 +61,6 @@ class _TaskObject:
     name: str
     body_id: int
     position: np.ndarray | None = None
-
-
-class _RobosuiteCamera(MujocoCamera):
-    """A :class:`MujocoCamera` that draws robosuite's visual geoms only.
-
-    robosuite puts collision geoms in geom group 0 (opaque, flat green/blue
-    robot links, a dark red duplicate of each object) and visual meshes in
-    group 1; its own renderer hides group 0. ``mujoco.Renderer`` shows groups
-    0-2 by default, so group 0 is switched off here for RGB, depth and
-    segmentation alike.
-    """
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        import mujoco
-
-        self._option = mujoco.MjvOption()
-        self._option.geomgroup[0] = 0
-
-    def _scene(self, data) -> None:
-        import mujoco
-
-        self._renderer.update_scene(data, camera=self.camera_id, scene_option=self._option)
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
-
-
-class _CameraGeometry:
-    """K and extrinsics of a camera without an offscreen renderer (``render=False``)."""
-
-    def __init__(self, model, camera_id: int, height: int, width: int) -> None:
-        self.model = model
-        self.camera_id = camera_id
-        self.height = height
-        self.width = width
-
-    def intrinsics(self) -> np.ndarray:
-        return camera_intrinsics(self.model, self.camera_id, self.height, self.width)
-
-    def extrinsics(self, data) -> np.ndarray:
-        return camera_extrinsics(data, self.camera_id)
-
-    def close(self) -> None:
-        pass
 
 
 def _import_robosuite():
@@ -136,14 +95,19 @@ class RobosuiteEnv(MujocoTaskEnv):
       close (Panda: gripper action > 0; G1: mean of the hand's 7 commands > 0).
       It reflects the command, not the finger positions, which stay apart
       when the gripper closes on an object. ``True`` after a reset.
+    * The G1 starts in a ready pose (shoulder pitch -1.0 rad, elbow pitch
+      0.9 rad, both arms) with the hands above the table, where ``agentview``
+      sees them; robosuite-models' own default holds them under the table top.
     * ``privileged/object_*``, ``object_names``: ``Lift``: ``["red cube"]``;
       ``Stack``: ``["red cube", "green cube"]`` (robosuite's cubeA is red,
       cubeB green); ``PickPlace<Obj>``: the object, then its goal
       compartment, e.g. ``["can", "bottom right bin"]``. The goal bin is one
       body with four compartments: the compartment slot carries the bin's body
-      id (its segmentation mask is the whole goal bin) and the position of the
-      compartment's floor centre, where robosuite's success test wants the
-      object. Compartments are named as seen from ``agentview``.
+      id (its segmentation mask is the whole goal bin, including the
+      translucent object ghosts robosuite draws in the compartments) and the
+      position of the compartment's floor centre, where robosuite's success
+      test wants the object. Compartments are named as seen from
+      ``agentview``.
     * ``language_instruction``: ``"pick up the red cube"``,
       ``"stack the red cube on the green cube"``,
       ``"place the can in the bottom right bin"`` (bread: bottom left, cereal
@@ -161,7 +125,9 @@ class RobosuiteEnv(MujocoTaskEnv):
 
     Resets draw robosuite's randomness (object placements, joint noise) from
     a generator seeded by the env's own rng, so ``set_seed`` makes the
-    sequence of episodes reproducible.
+    sequence of episodes reproducible. What robosuite draws when it builds the
+    model (object sizes) uses a fixed seed: every env of a task has the same
+    scene.
 
     Args:
         task (str): one of :data:`ROBOSUITE_TASKS`.
@@ -192,14 +158,19 @@ class RobosuiteEnv(MujocoTaskEnv):
     Examples:
         >>> from talker_rl.envs import RobosuiteEnv
         >>> env = RobosuiteEnv("Lift", image_size=64)
-        >>> env.set_seed(0)
+        >>> _ = env.set_seed(0)
         >>> td = env.reset()
-        >>> td["language_instruction"], td["object_names"]
+        >>> td["language_instruction"], list(td["object_names"])
         ('pick up the red cube', ['red cube'])
         >>> td["observation", "image"].shape, env.action_spec.shape
         (torch.Size([3, 64, 64]), torch.Size([7]))
         >>> env.close()
     """
+
+    # robosuite keeps collision geoms in group 0 (flat green/blue robot links,
+    # a dark duplicate of each object) and visual meshes in group 1; its own
+    # renderer hides group 0, and so do we (RGB, depth and segmentation alike).
+    visible_geom_groups = (1, 2)
 
     def __init__(
         self,
@@ -250,11 +221,15 @@ class RobosuiteEnv(MujocoTaskEnv):
             ignore_done=True,
             reward_shaping=False,
             control_freq=int(control_freq),
+            # robosuite draws object sizes (Lift's cube: 2.0-2.2 cm) from env.rng
+            # when it builds the model; a fixed build seed makes every env of
+            # a task the same scene, and _sim_reset reseeds the episodes.
+            seed=0,
         )
         try:
             self._setup()
         except BaseException:
-            self._env.close()
+            self._sim_close()
             raise
 
     def _setup(self) -> None:
@@ -271,6 +246,8 @@ class RobosuiteEnv(MujocoTaskEnv):
                 f"{self.robot_name!r}. Available: {available}."
             )
         self._robot = env.robots[0]
+        if self.robot_name.startswith("G1"):
+            self._raise_g1_arms()
         self.arms: list[str] = list(self._robot.arms)
         self._eef_sites = np.array([self._robot.eef_site_id[arm] for arm in self.arms])
         self._gripper_qpos = [
@@ -301,6 +278,19 @@ class RobosuiteEnv(MujocoTaskEnv):
             state_dim=state_dim,
             num_arms=len(self.arms),
         )
+
+    def _raise_g1_arms(self) -> None:
+        # robosuite-models' G1 starts with its hands below the table top, out of
+        # sight of every scene camera; start with the upper arms raised forward
+        # and the elbows bent, hands ~14 cm above the table at its near edge.
+        robot = self._robot
+        init_qpos = np.array(robot.init_qpos, dtype=np.float64)
+        for index, joint in enumerate(robot.robot_joints):
+            for suffix, angle in _G1_READY_POSE.items():
+                if joint.endswith(suffix):
+                    init_qpos[index] = angle
+        robot.init_qpos = init_qpos
+        self._env.reset()
 
     def _subtree(self, root: int) -> np.ndarray:
         model = self.mj_model
@@ -368,29 +358,19 @@ class RobosuiteEnv(MujocoTaskEnv):
     def object_names(self) -> list[str]:
         return [obj.name for obj in self._objects]
 
-    @property
-    def camera(self):
-        """The evidence camera: robosuite's visual geoms only; without a
-        renderer (matrices only) when ``render=False``."""
-        if self._camera is None:
-            height, width = self.image_size
-            if self.render_rgb:
-                self._camera = _RobosuiteCamera(
-                    self.mj_model,
-                    self.camera_name,
-                    height,
-                    width,
-                    shadows=self.shadows,
-                    geom_instance=self._geom_instance(),
-                )
-            else:
-                import mujoco
-
-                camera_id = mujoco.mj_name2id(
-                    self.mj_model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera_name
-                )
-                self._camera = _CameraGeometry(self.mj_model, camera_id, height, width)
-        return self._camera
+    def _geom_instance(self) -> np.ndarray:
+        # PickPlace draws a translucent "ghost" of each object at the centre of
+        # its goal compartment (robosuite's visual objects): count them as part
+        # of the goal bin, so that the compartment centre falls on the bin.
+        lut = super()._geom_instance()
+        if self.task in _PICK_PLACE:
+            model = self.mj_model
+            ghosts = {int(model.body(obj.root_body).id) for obj in self._env.visual_objects}
+            bin_id = self._objects[1].body_id
+            for geom in range(model.ngeom):
+                if int(model.geom_bodyid[geom]) in ghosts:
+                    lut[geom] = bin_id
+        return lut
 
     @property
     def robosuite_env(self):
