@@ -1,0 +1,84 @@
+"""Policies: the in-context VLA, its prompt assembly, tokenizer and image encoders.
+
+* :class:`InContextVLA` -- a torchrl :class:`~torchrl.modules.vla.VLAWrapperBase`
+  over a ``transformers`` causal LM that reads ``<spatial>`` evidence and
+  decodes an action chunk in one forward pass (or writes the evidence itself,
+  Gen-CoT).
+* :class:`PromptBuilder` and the ``SEGMENT_*`` codes -- the
+  ``[instruction, image, evidence, separator, actions]`` sequence and its
+  supervision masks for the three schemes of :data:`SCHEMES`.
+* :func:`load_default_tokenizer` -- the offline BPE tokenizer shipped with the package.
+* :class:`PatchImageEncoder`, :class:`HFVisionEncoder` -- image tokens.
+"""
+from talker_rl.modules._keys import (
+    ATTENTION_MASK_KEY,
+    GENERATED_CAPTION_KEY,
+    INPUT_IDS_KEY,
+    LABEL_MASK_KEY,
+    LABELS_KEY,
+    PROMPT_KEY,
+    PROMPT_TRUNCATED_KEY,
+    SEGMENT_IDS_KEY,
+)
+from talker_rl.modules._policy import InContextVLA, default_backbone_config
+from talker_rl.modules._prompt import (
+    IGNORE_INDEX,
+    SCHEMES,
+    SEGMENT_ACTION,
+    SEGMENT_EVIDENCE,
+    SEGMENT_IMAGE,
+    SEGMENT_INSTRUCTION,
+    SEGMENT_PAD,
+    SEGMENT_SEPARATOR,
+    SEGMENT_STATE,
+    PromptBuilder,
+    Scheme,
+)
+from talker_rl.modules._tokenizer import (
+    DEFAULT_TOKENIZER_PATH,
+    EVIDENCE_CLOSE,
+    EVIDENCE_OPEN,
+    SPECIAL_TOKENS,
+    ensure_prompt_tokens,
+    load_default_tokenizer,
+    save_default_tokenizer,
+    tokenizer_corpus,
+    train_tokenizer,
+)
+from talker_rl.modules._vision import HFVisionEncoder, PatchImageEncoder, vision_encoder_from_config
+
+__all__ = [
+    "InContextVLA",
+    "default_backbone_config",
+    "PromptBuilder",
+    "Scheme",
+    "SCHEMES",
+    "IGNORE_INDEX",
+    "SEGMENT_PAD",
+    "SEGMENT_INSTRUCTION",
+    "SEGMENT_IMAGE",
+    "SEGMENT_STATE",
+    "SEGMENT_EVIDENCE",
+    "SEGMENT_SEPARATOR",
+    "SEGMENT_ACTION",
+    "PROMPT_KEY",
+    "INPUT_IDS_KEY",
+    "ATTENTION_MASK_KEY",
+    "LABELS_KEY",
+    "LABEL_MASK_KEY",
+    "SEGMENT_IDS_KEY",
+    "PROMPT_TRUNCATED_KEY",
+    "GENERATED_CAPTION_KEY",
+    "SPECIAL_TOKENS",
+    "EVIDENCE_OPEN",
+    "EVIDENCE_CLOSE",
+    "DEFAULT_TOKENIZER_PATH",
+    "load_default_tokenizer",
+    "save_default_tokenizer",
+    "train_tokenizer",
+    "tokenizer_corpus",
+    "ensure_prompt_tokens",
+    "PatchImageEncoder",
+    "HFVisionEncoder",
+    "vision_encoder_from_config",
+]

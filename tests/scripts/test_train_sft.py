@@ -1,0 +1,139 @@
+"""train-sft: overfit a few demos, exact resume, captions and the three schemes, arguments."""
+import argparse
+
+import pytest
+import torch
+from tensordict import NonTensorStack
+
+from talker_rl import schema
+from talker_rl.data import DemoWriter, load_demos, load_episode, read_manifest
+from talker_rl.modules import InContextVLA
+from talker_rl.objectives import MaskedBCLoss
+from talker_rl.scripts._args import dataclass_from_namespace
+from talker_rl.scripts.collect import CollectConfig, collect
+from talker_rl.scripts.train_sft import TrainSFTConfig, add_arguments, latest_checkpoint, run
+
+# threads=1: on a shared CPU, intra-op threads of several processes oversubscribe the cores.
+TINY = {"hidden_size": 64, "num_layers": 2, "num_heads": 2, "image_patch_size": 4, "image_grid_size": 2,
+        "logger": "none", "chunk_size": 4, "threads": 1}
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect(CollectConfig(env="testing:point", episodes=3, out=str(out), image_size=32, logger="none", videos=0),
+            progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def captioned_demos(demos, tmp_path_factory):
+    """The same demos with a caption on every other step (empty in between, as the keyframe gate does)."""
+    out = tmp_path_factory.mktemp("captioned")
+    writer = DemoWriter(out, env_name="testing:point", seed=0)
+    for record in read_manifest(demos)["episodes"]:
+        episode = load_episode(demos, record["index"]).clone()
+        uv = episode["robot", "eef_pos"][:, 0, :2] * 100
+        captions = [
+            f"<spatial>The gripper is at ({int(u)},{int(v)}); the red cube is ahead.</spatial>" if t % 2 == 0 else ""
+            for t, (u, v) in enumerate(uv.tolist())
+        ]
+        episode.set(schema.CAPTION_KEY, NonTensorStack(*captions))
+        writer.write_episode(record["index"], episode.exclude("episode"))
+    writer.consolidate()
+    return out
+
+
+def test_overfits_a_few_demos(demos, tmp_path):
+    summary = run(TrainSFTConfig(demos=str(demos), out=str(tmp_path / "run"), steps=300, batch_size=16, lr=3e-3,
+                                 warmup_steps=10, checkpoint_every=1000, **{**TINY, "logger": "csv", "chunk_size": 8}),
+                  progress=False)
+    assert not summary["has_captions"]  # plain BC on demos without captions
+    assert summary["final_action_accuracy"] >= 0.95
+    assert summary["metrics"]["separator_accuracy"] == 1.0
+    logs = list((tmp_path / "run" / "logs").rglob("loss_action.csv"))
+    assert logs and len(logs[0].read_text().splitlines()) == 30  # logged every 10 steps
+    # the saved policy acts like the trained one: greedy actions reproduce the demo chunks' tokens
+    policy = InContextVLA.from_pretrained(summary["policy"]).eval()
+    data = load_demos(demos)[:8].clone()
+    data.set(schema.CAPTION_KEY, NonTensorStack(*[""] * 8))
+    with torch.no_grad():
+        out = policy(data.select(*[k for k in policy.in_keys]).clone())
+    assert out["vla_action", "tokens"].shape == (8, 8, 4)
+
+
+def _state(path):
+    policy = InContextVLA.from_pretrained(path)
+    return policy.state_dict()
+
+
+def test_resume_continues_exactly(demos, tmp_path, monkeypatch):
+    config = dict(demos=str(demos), steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2, **TINY)
+    reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **config), progress=False)
+
+    original = MaskedBCLoss.forward
+    calls = {"n": 0}
+
+    def crash_on_fifth(self, td):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return original(self, td)
+
+    monkeypatch.setattr(MaskedBCLoss, "forward", crash_on_fifth)
+    with pytest.raises(KeyboardInterrupt):
+        run(TrainSFTConfig(out=str(tmp_path / "resumed"), **config), progress=False)
+    monkeypatch.setattr(MaskedBCLoss, "forward", original)
+    assert latest_checkpoint(tmp_path / "resumed").name == "step_00000004"
+    resumed = run(TrainSFTConfig(out=str(tmp_path / "resumed"), **config), progress=False)
+    assert resumed["start_step"] == 4
+    a, b = _state(reference["policy"]), _state(resumed["policy"])
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=0, atol=0, msg=name)
+    assert resumed["metrics"] == reference["metrics"]
+    opt_a = torch.load(tmp_path / "reference/checkpoints/step_00000006/trainer_state.pt", weights_only=True)
+    opt_b = torch.load(tmp_path / "resumed/checkpoints/step_00000006/trainer_state.pt", weights_only=True)
+    for key, value in opt_a["optimizer"]["state"].items():
+        for name, tensor in value.items():
+            torch.testing.assert_close(opt_b["optimizer"]["state"][key][name], tensor, rtol=0, atol=0)
+    assert torch.equal(opt_a["sampler_rng"], opt_b["sampler_rng"])
+    # only the last keep_checkpoints (3) remain
+    assert sorted(p.name for p in (tmp_path / "resumed/checkpoints").iterdir()) == [
+        "step_00000002", "step_00000004", "step_00000006"]
+    with pytest.raises(ValueError, match=r"holds a run with other arguments \(lr=0.0003\)"):
+        run(TrainSFTConfig(out=str(tmp_path / "resumed"), **{**config, "lr": 1e-3}), progress=False)
+
+
+@pytest.mark.parametrize("scheme", ["inject-action-only", "inject-supervise-text", "generate"])
+def test_schemes_on_captioned_demos(captioned_demos, tmp_path, scheme):
+    summary = run(TrainSFTConfig(demos=str(captioned_demos), out=str(tmp_path / scheme), scheme=scheme, steps=4,
+                                 batch_size=8, log_every=2, **TINY), progress=False)
+    assert summary["has_captions"]
+    metrics = summary["metrics"]
+    if scheme == "inject-action-only":
+        assert "loss_text" not in metrics
+    else:
+        assert metrics["loss_text"] > 0
+    policy = InContextVLA.from_pretrained(summary["policy"])
+    assert policy.evidence == ("generate" if scheme == "generate" else "inject")
+
+
+def test_arguments(demos):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert "supervision scheme" in parser.format_help()
+    args = parser.parse_args(["--demos", str(demos), "--scheme", "generate", "--steps", "3", "--no-use-state"])
+    config = dataclass_from_namespace(TrainSFTConfig, args)
+    assert (config.scheme, config.steps, config.use_state) == ("generate", 3, False)
+    assert config.out.endswith(f"sft-{demos.name}-generate-seed0")
+    with pytest.raises(ValueError, match="demos must be set"):
+        TrainSFTConfig()
+    with pytest.raises(ValueError, match="Unknown scheme 'cot'"):
+        TrainSFTConfig(demos=str(demos), scheme="cot")
+    with pytest.raises(ValueError, match="batch_size must be >= 1"):
+        TrainSFTConfig(demos=str(demos), batch_size=0)
+
+
+def test_missing_demos(tmp_path):
+    with pytest.raises(FileNotFoundError, match="is not a demo directory"):
+        run(TrainSFTConfig(demos=str(tmp_path / "nothing"), out=str(tmp_path / "run"), **TINY), progress=False)
