@@ -14,13 +14,14 @@ along local **y** (the closing axis)::
                                                       grip_site: between the finger pads
 
 Every name is prefixed (``prefix="left_"`` gives ``left_grip_site``,
-``left_wrist_pitch_joint``, ``left_finger_l_joint``, ``left_gripper_actuator``...).
+``left_wrist_pitch_joint``, ``left_finger_l_joint``, ``left_finger_l_actuator``...).
 The fingers are driven by one position actuator per finger with a limited force,
 the pads have a high friction, the bodies are gravity compensated. The gripper's
-geoms use collision bit 2 (``contype = conaffinity = 2``) so they do not collide
-with the robot's own geoms (bit 1) but do collide with scene geoms that set both
-bits (``3``).
+geoms have ``contype = 2, conaffinity = 0``: they touch whatever accepts bit 2
+(the scene of :class:`~talker_rl.envs.MJCFTabletopEnv` accepts bits 1, 2 and 4)
+but neither the robot (``conaffinity = 0`` there too) nor each other.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -33,7 +34,7 @@ __all__ = ["GripperNames", "attach_parallel_gripper", "GRIPPER_OPEN_WIDTH"]
 #: Travel of each finger (m): the gap between the pads is ``2 * q``.
 GRIPPER_OPEN_WIDTH = 0.045
 
-#: Collision bit of the gripper (robot geoms use bit 1, scene geoms both).
+#: Collision bit of the gripper's geoms (they accept none).
 GRIPPER_COLLISION_BIT = 2
 
 _WRIST_DOFS = {"pitch": (0.0, 1.0, 0.0), "yaw": (0.0, 0.0, 1.0), "roll": (1.0, 0.0, 0.0)}
@@ -65,17 +66,22 @@ def _gripper_spec(
     wrist_range: float,
     camera: bool,
     rgba: Sequence[float],
+    degree: bool,
 ):
     import mujoco
 
     spec = mujoco.MjSpec()
-    spec.compiler.degree = False
-    collision = dict(contype=GRIPPER_COLLISION_BIT, conaffinity=GRIPPER_COLLISION_BIT)
+    # joint ranges are read with the compiler settings of the spec that
+    # finally compiles them (the robot's): write them in its unit
+    spec.compiler.degree = degree
+    if degree:
+        wrist_range = float(np.rad2deg(wrist_range))
+    collision = dict(contype=GRIPPER_COLLISION_BIT, conaffinity=0)
     parent = spec.worldbody
     wrist_joints = []
     offset = 0.0
     root_name = None
-    for index, dof in enumerate(wrist_dofs):
+    for dof in wrist_dofs:
         if dof not in _WRIST_DOFS:
             raise ValueError(
                 f"wrist_dofs entry {dof!r} is unknown. Available: {sorted(_WRIST_DOFS)}."
@@ -101,7 +107,7 @@ def _gripper_spec(
         wrist_joints.append(f"wrist_{dof}_joint")
         root_name = root_name or body.name
         parent = body
-        offset = 0.02 if index == 0 else 0.02
+        offset = 0.02  # the next link sits 2 cm further along the approach axis
     palm = parent.add_body(name="palm", pos=[offset + 0.01, 0, 0], gravcomp=1.0)
     root_name = root_name or palm.name
     palm.add_geom(
@@ -158,7 +164,6 @@ def _gripper_spec(
         rgba=[1, 0, 0, 0.0],
         group=5,
     )
-    spec.add_exclude(bodyname1="finger_l", bodyname2="finger_r")
     for name, joint in zip(actuators, finger_joints):
         spec.add_actuator(
             name=name,
@@ -182,8 +187,13 @@ def _gripper_spec(
             xyaxes=[0, -1, 0, 0.35, 0, 0.94],
             fovy=75.0,
         )
-    return spec, root_name, tuple(wrist_joints), tuple(finger_joints), tuple(actuators), tuple(
-        finger_bodies
+    return (
+        spec,
+        root_name,
+        tuple(wrist_joints),
+        tuple(finger_joints),
+        tuple(actuators),
+        tuple(finger_bodies),
     )
 
 
@@ -238,9 +248,15 @@ def attach_parallel_gripper(
             f"Available: {available}."
         )
     gripper, root, wrist, fingers, actuators, finger_bodies = _gripper_spec(
-        wrist_dofs=tuple(wrist_dofs), wrist_range=float(wrist_range), camera=camera, rgba=rgba
+        wrist_dofs=tuple(wrist_dofs),
+        wrist_range=float(wrist_range),
+        camera=camera,
+        rgba=rgba,
+        degree=bool(robot_spec.compiler.degree),
     )
-    frame = mount.add_frame(pos=list(np.asarray(pos, dtype=float)), quat=list(np.asarray(quat, dtype=float)))
+    frame = mount.add_frame(
+        pos=list(np.asarray(pos, dtype=float)), quat=list(np.asarray(quat, dtype=float))
+    )
     frame.attach_body(gripper.body(root), prefix, "")
     # The attached actuators/exclude come along with the child spec's body.
     return GripperNames(
