@@ -6,6 +6,9 @@ Subcommands:
     train-sft     supervised fine-tuning of the in-context policy on (annotated) demos
     envs          list the env names every command accepts
 
+A missing optional dependency (e.g. transformers for train-sft) surfaces only
+when that subcommand runs.
+
 Each subcommand module under :mod:`talker_rl.scripts` exposes one config
 dataclass, ``add_arguments(parser)`` and ``run(config) -> dict``; the summary
 dict is printed as JSON.

@@ -71,6 +71,31 @@ __all__ = [
     "SOURCE_NONE",
     "SOURCE_DETECTOR",
     "SOURCE_VLM",
+    "OBJECT_QUERIES_KEY",
+    "OBJECT_DESCRIPTIONS_KEY",
+    "LOCATOR_TEXT_KEY",
+    "DEPTH_MAP_KEY",
+    "OBJECTS_MATCHES_UV_KEY",
+    "OBJECTS_MATCHES_SCORE_KEY",
+    "OBJECTS_MATCHES_MASK_KEY",
+    "STEPS_SINCE_KEYFRAME_KEY",
+    "TOOL_TIME_KEY",
+    "TOOL_NAMES",
+    "RELATIONS_KEY",
+    "GRIPPER_OBJECT_OFFSET_KEY",
+    "GRIPPER_OBJECT_DEPTH_DIFF_KEY",
+    "GRIPPER_OBJECT_RELATION_KEY",
+    "OBJECT_OBJECT_OFFSET_KEY",
+    "OBJECT_OBJECT_DEPTH_DIFF_KEY",
+    "OBJECT_OBJECT_RELATION_KEY",
+    "PROMPT_KEY",
+    "INPUT_IDS_KEY",
+    "ATTENTION_MASK_KEY",
+    "LABELS_KEY",
+    "LABEL_MASK_KEY",
+    "SEGMENT_IDS_KEY",
+    "PROMPT_TRUNCATED_KEY",
+    "GENERATED_CAPTION_KEY",
 ]
 
 # -- Environment outputs ------------------------------------------------------
@@ -141,3 +166,80 @@ TOOL_CALLS_KEY: NestedKey = (EVIDENCE_KEY, "tool_calls")
 SOURCE_NONE: int = 0
 SOURCE_DETECTOR: int = 1
 SOURCE_VLM: int = 2
+
+
+# -- Evidence transforms: queries, VLM answers, depth map, matches, timing, relations ---
+#: Object queries parsed from the instruction, one str per slot (NonTensorStack
+#: ``[K]``), ``""`` in unused slots. Target first, then destination, then landmarks.
+OBJECT_QUERIES_KEY: NestedKey = "object_queries"
+#: Qualitative location given by the VLM locator per slot (NonTensorStack
+#: ``[K]``), ``""`` where it gave coordinates, abstained or was not asked.
+OBJECT_DESCRIPTIONS_KEY: NestedKey = "object_descriptions"
+#: The VLM locator's raw answer per slot (NonTensorStack ``[K]``), kept for
+#: diagnosis of abstentions (malformed, truncated or out-of-image answers).
+LOCATOR_TEXT_KEY: NestedKey = "object_locator_text"
+#: Normalised relative depth map, float32 ``[1, H, W]`` in ``[0, 1]``, 1 = near.
+DEPTH_MAP_KEY: NestedKey = (EVIDENCE_KEY, "depth_map")
+#: Every match of each query, best first, float32 ``[K, M, 2]`` (NaN where unused).
+OBJECTS_MATCHES_UV_KEY: NestedKey = (EVIDENCE_KEY, "objects", "matches_uv")
+#: Scores of the matches, float32 ``[K, M]`` (0 where unused).
+OBJECTS_MATCHES_SCORE_KEY: NestedKey = (EVIDENCE_KEY, "objects", "matches_score")
+#: Match used, bool ``[K, M]``.
+OBJECTS_MATCHES_MASK_KEY: NestedKey = (EVIDENCE_KEY, "objects", "matches_mask")
+#: Steps since the last keyframe, int64 ``[1]`` (0 on a keyframe).
+STEPS_SINCE_KEYFRAME_KEY: NestedKey = (EVIDENCE_KEY, "steps_since_keyframe")
+#: Cumulative wall time per tool this episode, float32 ``[T]``, seconds.
+TOOL_TIME_KEY: NestedKey = (EVIDENCE_KEY, "tool_time")
+#: Tool order of ``schema.TOOL_CALLS_KEY`` and :data:`TOOL_TIME_KEY`.
+TOOL_NAMES: tuple[str, ...] = ("depth", "detector", "vlm")
+
+RELATIONS_KEY: NestedKey = (EVIDENCE_KEY, "relations")
+#: Object minus gripper pixel offset ``(du, dv)``, float32 ``[A, K, 2]``.
+GRIPPER_OBJECT_OFFSET_KEY: NestedKey = (EVIDENCE_KEY, "relations", "gripper_object_offset")
+#: Object minus gripper relative depth, float32 ``[A, K]`` (> 0: object nearer).
+GRIPPER_OBJECT_DEPTH_DIFF_KEY: NestedKey = (
+    EVIDENCE_KEY,
+    "relations",
+    "gripper_object_depth_diff",
+)
+#: Qualitative relation of each object to each gripper, int64 ``[A, K, 3]``
+#: (horizontal, vertical, depth codes of :mod:`talker_rl.transforms._relations`).
+GRIPPER_OBJECT_RELATION_KEY: NestedKey = (EVIDENCE_KEY, "relations", "gripper_object")
+#: Object ``i`` minus object ``j`` pixel offset, float32 ``[K, K, 2]``.
+OBJECT_OBJECT_OFFSET_KEY: NestedKey = (EVIDENCE_KEY, "relations", "object_object_offset")
+#: Object ``i`` minus object ``j`` relative depth, float32 ``[K, K]``.
+OBJECT_OBJECT_DEPTH_DIFF_KEY: NestedKey = (
+    EVIDENCE_KEY,
+    "relations",
+    "object_object_depth_diff",
+)
+#: Qualitative relation of object ``i`` to object ``j``, int64 ``[K, K, 3]``.
+OBJECT_OBJECT_RELATION_KEY: NestedKey = (EVIDENCE_KEY, "relations", "object_object")
+
+
+# -- Policy prompts (talker_rl.modules) ------------------------------------
+PROMPT_KEY: NestedKey = "prompt"
+#: Token ids of the prompt, int64 ``[L]``: text ids for the instruction, the
+#: evidence and the separator, placeholder ids (``<image>``, ``<state>``,
+#: ``<action>``) where the policy inserts image, proprio and action-query
+#: embeddings.
+INPUT_IDS_KEY: NestedKey = (PROMPT_KEY, "input_ids")
+#: Real token (``True``) or left padding (``False``), bool ``[L]``.
+ATTENTION_MASK_KEY: NestedKey = (PROMPT_KEY, "attention_mask")
+#: Target of each position, int64 ``[L]``: the text id at text positions
+#: (predicted from the previous position), the action bin in
+#: ``[0, num_bins)`` at action positions (predicted by the action query at
+#: that position), ``-100`` where a position has no target.
+LABELS_KEY: NestedKey = (PROMPT_KEY, "labels")
+#: Supervised position of the scheme, bool ``[L]``.
+LABEL_MASK_KEY: NestedKey = (PROMPT_KEY, "label_mask")
+#: Segment code of each position, int64 ``[L]`` (``SEGMENT_*`` constants of
+#: :mod:`talker_rl.modules`).
+SEGMENT_IDS_KEY: NestedKey = (PROMPT_KEY, "segment_ids")
+#: Caption tokens dropped to fit the context budget, int64 ``[1]`` (0 when
+#: nothing was cut).
+PROMPT_TRUNCATED_KEY: NestedKey = (PROMPT_KEY, "truncated_tokens")
+#: Evidence written by the policy itself in ``evidence="generate"`` mode
+#: (Gen-CoT), str (NonTensor). Kept at the root, like every string of the
+#: schema (torchrl 0.14.1's ParallelEnv cannot copy strings in sub-tensordicts).
+GENERATED_CAPTION_KEY: NestedKey = "generated_caption"

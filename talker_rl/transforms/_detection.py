@@ -1,0 +1,608 @@
+"""Object localisation: an open-vocabulary detector, a VLM locator, and their cascade."""
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite
+from torchrl.envs.transforms import Compose
+
+from talker_rl import schema
+from talker_rl.tools._types import DetectorBackend, LocatorAnswer, LocatorBackend
+from talker_rl.transforms._gating import (
+    _check_image,
+    _context_row,
+    _flat_strings,
+    _image_row,
+    _KeyframeToolTransform,
+    _require,
+    _rows,
+    _spec_shape,
+)
+from talker_rl.transforms._keys import (
+    LOCATOR_TEXT_KEY,
+    OBJECT_DESCRIPTIONS_KEY,
+    OBJECT_QUERIES_KEY,
+    OBJECTS_MATCHES_MASK_KEY,
+    OBJECTS_MATCHES_SCORE_KEY,
+    OBJECTS_MATCHES_UV_KEY,
+    TOOL_NAMES,
+)
+
+__all__ = ["ObjectDetection", "VLMLocator", "ToolCascade"]
+
+_NAN = float("nan")
+
+
+def _context_keys(
+    depth_key, segmentation_key, object_ids_key, object_names_key, object_pos_key,
+    intrinsics_key, extrinsics_key,
+) -> dict:
+    return {
+        "depth": depth_key,
+        "segmentation": segmentation_key,
+        "object_ids": object_ids_key,
+        "object_names": object_names_key,
+        "object_pos": object_pos_key,
+        "intrinsics": intrinsics_key,
+        "extrinsics": extrinsics_key,
+    }
+
+
+def _inside(uv, width: int, height: int) -> bool:
+    u, v = float(uv[0]), float(uv[1])
+    return math.isfinite(u) and math.isfinite(v) and -0.5 <= u < width - 0.5 and -0.5 <= v < height - 0.5
+
+
+class _ObjectTool(_KeyframeToolTransform):
+    """Shared arguments and context of the object tools."""
+
+    def __init__(
+        self,
+        *,
+        in_keys,
+        out_keys,
+        max_objects: int | None,
+        image_key: NestedKey,
+        queries_key: NestedKey,
+        mask_key: NestedKey,
+        uv_key: NestedKey,
+        score_key: NestedKey,
+        source_key: NestedKey,
+        context_keys: dict,
+        keyframe_key: NestedKey,
+        tool_calls_key: NestedKey,
+    ) -> None:
+        if max_objects is not None and int(max_objects) < 1:
+            raise ValueError(f"max_objects must be >= 1 or None, got {max_objects}.")
+        super().__init__(
+            in_keys=in_keys, out_keys=out_keys, keyframe_key=keyframe_key, tool_calls_key=tool_calls_key
+        )
+        self.max_objects = None if max_objects is None else int(max_objects)
+        self.image_key = image_key
+        self.queries_key = queries_key
+        self.mask_key = mask_key
+        self.uv_key = uv_key
+        self.score_key = score_key
+        self.source_key = source_key
+        self._context_keys = context_keys
+
+    def _num_slots(self, td: TensorDictBase) -> int:
+        queries = _require(self, td, self.queries_key, "queries_key")
+        rows = _flat_strings(queries, td.batch_size)
+        width = len(rows[0]) if rows else 0
+        return self.max_objects if self.max_objects is not None else width
+
+    def _num_slots_spec(self, observation_spec: Composite) -> int:
+        shape = _spec_shape(self, observation_spec, self.queries_key, "queries_key")
+        return self.max_objects if self.max_objects is not None else int(shape[-1])
+
+    def _queries(self, td: TensorDictBase, rows: torch.Tensor, width: int) -> list[list[str]]:
+        all_rows = _flat_strings(td.get(self.queries_key), td.batch_size)
+        mask = td.get(self.mask_key, None)
+        if mask is not None:
+            mask = mask.reshape(td.batch_size.numel(), -1).cpu()
+        out = []
+        for row in rows.tolist():
+            queries = [str(q) for q in all_rows[row]][:width]
+            queries += [""] * (width - len(queries))
+            if mask is not None:
+                queries = [q if (i < mask.shape[1] and bool(mask[row, i])) else "" for i, q in enumerate(queries)]
+            out.append(queries)
+        return out
+
+    def _image(self, td: TensorDictBase) -> torch.Tensor:
+        image = _require(self, td, self.image_key, "image_key")
+        _check_image(self, image, td.batch_dims, "image_key")
+        return image
+
+
+class ObjectDetection(_ObjectTool):
+    """Localises the object queries with a detector backend (the first tool of the cascade).
+
+    Reads the image, ``"object_queries"`` ``[*B, K]`` (and the slot mask) and,
+    for oracle backends, the simulator context (segmentation, object ids /
+    names / positions, ``K``, extrinsics). On each keyframe row it calls
+    ``backend(image, queries, context)`` once with the row's non-empty
+    queries, and writes::
+
+        ("evidence", "objects", "uv")             float32 [*B, K, 2]  best match, NaN if none
+        ("evidence", "objects", "score")          float32 [*B, K]     its score, 0 if none
+        ("evidence", "objects", "source")         int64   [*B, K]     1 (detector) or 0 (none)
+        ("evidence", "objects", "matches_uv")     float32 [*B, K, M, 2]  every match, best first
+        ("evidence", "objects", "matches_score")  float32 [*B, K, M]
+        ("evidence", "objects", "matches_mask")   bool    [*B, K, M]
+
+    All matches are kept (up to ``max_matches``) for disambiguation
+    downstream; matches whose centre lies outside the image or scores below
+    ``min_score`` are dropped. Calls and wall time count under ``"detector"``
+    in ``("evidence", "tool_calls")`` / ``("evidence", "tool_time")``.
+    Non-keyframe rows carry the last keyframe's result.
+
+    Args:
+        backend (DetectorBackend): ``backend(image, queries, context) -> list[list[Detection]]``,
+            e.g. :class:`~talker_rl.tools.SegmentationOracle`,
+            :class:`~talker_rl.tools.GroundingDINODetector`, :class:`~talker_rl.tools.OWLv2Detector`.
+
+    Keyword Args:
+        max_objects (int | None): slots ``K`` (default: the width of the queries).
+        max_matches (int): ``M``. Default 4.
+        min_score (float): drop matches scoring below. Default 0.
+        image_key, queries_key, mask_key (NestedKey): inputs.
+        uv_key, score_key, source_key, matches_uv_key, matches_score_key,
+        matches_mask_key (NestedKey): outputs.
+        depth_key, segmentation_key, object_ids_key, object_names_key,
+        object_pos_key, intrinsics_key, extrinsics_key (NestedKey): context
+            passed to the backend when present.
+        keyframe_key (NestedKey): keyframe flag to obey.
+
+    Raises:
+        TypeError: for a non-callable backend or a non-uint8 image.
+        ValueError: for a bad image shape, ``max_matches < 1``, or a backend
+            returning a list of the wrong length.
+        KeyError: when the image or the queries are missing.
+
+    Examples:
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> from talker_rl.tools import SegmentationOracle
+        >>> from talker_rl.transforms import InstructionParser, ObjectDetection
+        >>> env = TransformedEnv(PointTabletopEnv(image_size=64), Compose(
+        ...     InstructionParser(max_objects=2), ObjectDetection(SegmentationOracle())))
+        >>> _ = env.set_seed(0)
+        >>> td = env.reset()
+        >>> print(td.get("object_queries").tolist(), td["evidence", "objects", "source"].tolist())
+        ['red cube', ''] [1, 0]
+        >>> print(td["evidence", "objects", "uv"])
+        tensor([[16.8261, 41.0000],
+                [    nan,     nan]])
+    """
+
+    tool_slots = (TOOL_NAMES.index("detector"),)
+
+    def __init__(
+        self,
+        backend: DetectorBackend,
+        *,
+        max_objects: int | None = None,
+        max_matches: int = 4,
+        min_score: float = 0.0,
+        image_key: NestedKey = schema.IMAGE_KEY,
+        queries_key: NestedKey = OBJECT_QUERIES_KEY,
+        mask_key: NestedKey = schema.OBJECTS_MASK_KEY,
+        uv_key: NestedKey = schema.OBJECTS_UV_KEY,
+        score_key: NestedKey = schema.OBJECTS_SCORE_KEY,
+        source_key: NestedKey = schema.OBJECTS_SOURCE_KEY,
+        matches_uv_key: NestedKey = OBJECTS_MATCHES_UV_KEY,
+        matches_score_key: NestedKey = OBJECTS_MATCHES_SCORE_KEY,
+        matches_mask_key: NestedKey = OBJECTS_MATCHES_MASK_KEY,
+        depth_key: NestedKey = schema.DEPTH_KEY,
+        segmentation_key: NestedKey = schema.SEGMENTATION_KEY,
+        object_ids_key: NestedKey = schema.OBJECT_IDS_KEY,
+        object_names_key: NestedKey = schema.OBJECT_NAMES_KEY,
+        object_pos_key: NestedKey = schema.OBJECT_POS_KEY,
+        intrinsics_key: NestedKey = schema.INTRINSICS_KEY,
+        extrinsics_key: NestedKey = schema.EXTRINSICS_KEY,
+        keyframe_key: NestedKey = schema.KEYFRAME_KEY,
+        tool_calls_key: NestedKey = schema.TOOL_CALLS_KEY,
+    ) -> None:
+        if not callable(backend):
+            raise TypeError(
+                f"ObjectDetection: backend must be callable as backend(image, queries, context), "
+                f"got {type(backend).__name__}."
+            )
+        if int(max_matches) < 1:
+            raise ValueError(f"max_matches must be >= 1, got {max_matches}.")
+        super().__init__(
+            in_keys=[image_key, queries_key],
+            out_keys=[uv_key, score_key, source_key, matches_uv_key, matches_score_key, matches_mask_key],
+            max_objects=max_objects,
+            image_key=image_key,
+            queries_key=queries_key,
+            mask_key=mask_key,
+            uv_key=uv_key,
+            score_key=score_key,
+            source_key=source_key,
+            context_keys=_context_keys(
+                depth_key, segmentation_key, object_ids_key, object_names_key,
+                object_pos_key, intrinsics_key, extrinsics_key,
+            ),
+            keyframe_key=keyframe_key,
+            tool_calls_key=tool_calls_key,
+        )
+        self.backend = backend
+        self.max_matches = int(max_matches)
+        self.min_score = float(min_score)
+        self.matches_uv_key = matches_uv_key
+        self.matches_score_key = matches_score_key
+        self.matches_mask_key = matches_mask_key
+
+    def _out(self, k: int) -> dict:
+        m = self.max_matches
+        return {
+            self.uv_key: ((k, 2), torch.float32, _NAN),
+            self.score_key: ((k,), torch.float32, 0.0),
+            self.source_key: ((k,), torch.int64, schema.SOURCE_NONE),
+            self.matches_uv_key: ((k, m, 2), torch.float32, _NAN),
+            self.matches_score_key: ((k, m), torch.float32, 0.0),
+            self.matches_mask_key: ((k, m), torch.bool, False),
+        }
+
+    def _fields(self, td: TensorDictBase):
+        self._image(td)
+        return self._out(self._num_slots(td))
+
+    def _spec_fields(self, observation_spec: Composite):
+        _spec_shape(self, observation_spec, self.image_key, "image_key")
+        return self._out(self._num_slots_spec(observation_spec))
+
+    def _compute(self, td: TensorDictBase, rows: torch.Tensor):
+        batch_shape = td.batch_size
+        k, m = self._num_slots(td), self.max_matches
+        n = rows.numel()
+        fields = self._out(k)
+        out = {key: torch.full((n, *shape), fill, dtype=dtype) for key, (shape, dtype, fill) in fields.items()}
+        calls = torch.zeros(n, 1, dtype=torch.int64)
+        seconds = torch.zeros(n, 1, dtype=torch.float32)
+        height, width = self._image(td).shape[-2:]
+        for i, (row, queries) in enumerate(zip(rows.tolist(), self._queries(td, rows, k))):
+            active = [j for j, q in enumerate(queries) if q]
+            if not active:
+                continue
+            image = _image_row(td, self.image_key, row, batch_shape)
+            context = _context_row(td, self._context_keys, row, batch_shape)
+            start = time.perf_counter()
+            results = self.backend(image, [queries[j] for j in active], context)
+            seconds[i, 0] = time.perf_counter() - start
+            calls[i, 0] = 1
+            if len(results) != len(active):
+                raise ValueError(
+                    f"ObjectDetection: the backend {type(self.backend).__name__} returned "
+                    f"{len(results)} result lists for {len(active)} queries; it must return one "
+                    f"(possibly empty) list per query."
+                )
+            for j, detections in zip(active, results):
+                kept = [
+                    d for d in detections
+                    if float(d.score) >= self.min_score and _inside(d.uv, int(width), int(height))
+                ]
+                kept.sort(key=lambda d: -float(d.score))
+                kept = kept[:m]
+                for r, det in enumerate(kept):
+                    out[self.matches_uv_key][i, j, r] = torch.tensor([float(det.uv[0]), float(det.uv[1])])
+                    out[self.matches_score_key][i, j, r] = float(det.score)
+                    out[self.matches_mask_key][i, j, r] = True
+                if kept:
+                    out[self.uv_key][i, j] = out[self.matches_uv_key][i, j, 0]
+                    out[self.score_key][i, j] = float(kept[0].score)
+                    out[self.source_key][i, j] = schema.SOURCE_DETECTOR
+        return out, {}, calls, seconds
+
+
+class VLMLocator(_ObjectTool):
+    """Asks a VLM locator backend where the objects are (alone, or as the cascade's fallback).
+
+    On each keyframe row, for each used slot that needs it, calls
+    ``backend(image, query, context) -> LocatorAnswer`` (one call per slot).
+    A slot needs it when ``threshold`` is None (VLM-only: every used slot) or
+    when its current source is 0 (missed) or its score is below ``threshold``
+    (the fallback of :class:`ToolCascade`). The answer sets the slot:
+
+    * coordinates inside the image: ``uv``, ``score = confidence``, source 2;
+    * a qualitative description: ``uv`` NaN, ``score = confidence``, source 2,
+      and the text in ``"object_descriptions"``;
+    * an abstention (malformed, truncated or out-of-image answers included):
+      ``uv`` NaN, score 0, source 0 -- never coordinates.
+
+    The raw answer of every asked slot is kept in ``"object_locator_text"``.
+    Slots not asked keep the values already in the TensorDict (the
+    detector's). Writes ``("evidence", "objects", "uv" | "score" | "source")``
+    and the two root string entries ``[*B, K]``. Calls and wall time count
+    under ``"vlm"``. The prompt is the backend's (see
+    :data:`~talker_rl.tools.LOCATOR_PROMPT` for the transformers one).
+
+    Args:
+        backend (LocatorBackend): e.g. :class:`~talker_rl.tools.ScriptedVLM`,
+            :class:`~talker_rl.tools.TransformersVLMLocator`.
+
+    Keyword Args:
+        threshold (float | None): see above. Default None.
+        max_objects (int | None): slots ``K`` (default: the width of the queries).
+        image_key, queries_key, mask_key, uv_key, score_key, source_key,
+        descriptions_key, raw_text_key (NestedKey): inputs / outputs.
+        depth_key, segmentation_key, object_ids_key, object_names_key,
+        object_pos_key, intrinsics_key, extrinsics_key (NestedKey): context.
+        keyframe_key (NestedKey): keyframe flag to obey.
+
+    Raises:
+        TypeError: for a non-callable backend, a backend not returning a
+            :class:`~talker_rl.tools.LocatorAnswer`, or a non-uint8 image.
+        ValueError: for a bad image shape or a threshold outside ``[0, 1]``.
+        KeyError: when the image or the queries are missing.
+
+    Examples:
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> from talker_rl.tools import ScriptedVLM
+        >>> from talker_rl.transforms import InstructionParser, VLMLocator
+        >>> env = TransformedEnv(PointTabletopEnv(image_size=64), Compose(
+        ...     InstructionParser(max_objects=1), VLMLocator(ScriptedVLM(noise_px=0.0))))
+        >>> _ = env.set_seed(0)
+        >>> td = env.reset()
+        >>> print(td["evidence", "objects", "source"].tolist(), td.get("object_locator_text").tolist())
+        [2] ['{"x": 17, "y": 41, "confidence": 0.8}']
+        >>> print(td["evidence", "objects", "uv"])
+        tensor([[16.9252, 41.0077]])
+    """
+
+    tool_slots = (TOOL_NAMES.index("vlm"),)
+
+    def __init__(
+        self,
+        backend: LocatorBackend,
+        *,
+        threshold: float | None = None,
+        max_objects: int | None = None,
+        image_key: NestedKey = schema.IMAGE_KEY,
+        queries_key: NestedKey = OBJECT_QUERIES_KEY,
+        mask_key: NestedKey = schema.OBJECTS_MASK_KEY,
+        uv_key: NestedKey = schema.OBJECTS_UV_KEY,
+        score_key: NestedKey = schema.OBJECTS_SCORE_KEY,
+        source_key: NestedKey = schema.OBJECTS_SOURCE_KEY,
+        descriptions_key: NestedKey = OBJECT_DESCRIPTIONS_KEY,
+        raw_text_key: NestedKey = LOCATOR_TEXT_KEY,
+        depth_key: NestedKey = schema.DEPTH_KEY,
+        segmentation_key: NestedKey = schema.SEGMENTATION_KEY,
+        object_ids_key: NestedKey = schema.OBJECT_IDS_KEY,
+        object_names_key: NestedKey = schema.OBJECT_NAMES_KEY,
+        object_pos_key: NestedKey = schema.OBJECT_POS_KEY,
+        intrinsics_key: NestedKey = schema.INTRINSICS_KEY,
+        extrinsics_key: NestedKey = schema.EXTRINSICS_KEY,
+        keyframe_key: NestedKey = schema.KEYFRAME_KEY,
+        tool_calls_key: NestedKey = schema.TOOL_CALLS_KEY,
+    ) -> None:
+        if not callable(backend):
+            raise TypeError(
+                f"VLMLocator: backend must be callable as backend(image, query, context), "
+                f"got {type(backend).__name__}."
+            )
+        if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
+            raise ValueError(f"threshold must be in [0, 1] or None, got {threshold}.")
+        super().__init__(
+            in_keys=[image_key, queries_key],
+            out_keys=[uv_key, score_key, source_key, descriptions_key, raw_text_key],
+            max_objects=max_objects,
+            image_key=image_key,
+            queries_key=queries_key,
+            mask_key=mask_key,
+            uv_key=uv_key,
+            score_key=score_key,
+            source_key=source_key,
+            context_keys=_context_keys(
+                depth_key, segmentation_key, object_ids_key, object_names_key,
+                object_pos_key, intrinsics_key, extrinsics_key,
+            ),
+            keyframe_key=keyframe_key,
+            tool_calls_key=tool_calls_key,
+        )
+        self.backend = backend
+        self.threshold = None if threshold is None else float(threshold)
+        self.descriptions_key = descriptions_key
+        self.raw_text_key = raw_text_key
+
+    def _out(self, k: int) -> dict:
+        return {
+            self.uv_key: ((k, 2), torch.float32, _NAN),
+            self.score_key: ((k,), torch.float32, 0.0),
+            self.source_key: ((k,), torch.int64, schema.SOURCE_NONE),
+        }
+
+    def _fields(self, td: TensorDictBase):
+        self._image(td)
+        return self._out(self._num_slots(td))
+
+    def _spec_fields(self, observation_spec: Composite):
+        _spec_shape(self, observation_spec, self.image_key, "image_key")
+        return self._out(self._num_slots_spec(observation_spec))
+
+    def _string_fields(self) -> dict:
+        k = getattr(self, "_k", None)
+        return {self.descriptions_key: k, self.raw_text_key: k}
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._k = self._num_slots_spec(observation_spec)
+        return super().transform_observation_spec(observation_spec)
+
+    def _gated(self, td: TensorDictBase, reset):
+        self._k = self._num_slots(td)
+        return super()._gated(td, reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._k = self._num_slots(tensordict)
+        return super().forward(tensordict)
+
+    def _current(self, td: TensorDictBase, rows: torch.Tensor, k: int):
+        """The detector's values of the rows (empty when there is no detector before)."""
+        n = rows.numel()
+        defaults = self._out(k)
+        out = {}
+        for key, (shape, dtype, fill) in defaults.items():
+            if td.get(key, None) is not None:
+                value = _rows(td, key, rows).to(dtype).cpu().clone()
+                if value.shape[1:] == shape:
+                    out[key] = value
+                    continue
+            out[key] = torch.full((n, *shape), fill, dtype=dtype)
+        return out
+
+    def _needs(self, source: int, score: float) -> bool:
+        if self.threshold is None:
+            return True
+        return source == schema.SOURCE_NONE or score < self.threshold
+
+    def _compute(self, td: TensorDictBase, rows: torch.Tensor):
+        batch_shape = td.batch_size
+        k = self._num_slots(td)
+        height, width = (int(s) for s in self._image(td).shape[-2:])
+        out = self._current(td, rows, k)
+        n = rows.numel()
+        descriptions = [[""] * k for _ in range(n)]
+        texts = [[""] * k for _ in range(n)]
+        calls = torch.zeros(n, 1, dtype=torch.int64)
+        seconds = torch.zeros(n, 1, dtype=torch.float32)
+        for i, (row, queries) in enumerate(zip(rows.tolist(), self._queries(td, rows, k))):
+            asked = [
+                j for j, q in enumerate(queries)
+                if q and self._needs(int(out[self.source_key][i, j]), float(out[self.score_key][i, j]))
+            ]
+            if not asked:
+                continue
+            image = _image_row(td, self.image_key, row, batch_shape)
+            context = _context_row(td, self._context_keys, row, batch_shape)
+            for j in asked:
+                start = time.perf_counter()
+                answer = self.backend(image, queries[j], context)
+                seconds[i, 0] += time.perf_counter() - start
+                calls[i, 0] += 1
+                if not isinstance(answer, LocatorAnswer):
+                    raise TypeError(
+                        f"VLMLocator: the backend {type(self.backend).__name__} returned "
+                        f"{type(answer).__name__}; it must return a talker_rl.tools.LocatorAnswer."
+                    )
+                texts[i][j] = str(answer.raw_text)
+                confidence = min(1.0, max(0.0, float(answer.confidence)))
+                if answer.uv is not None and _inside(answer.uv, width, height):
+                    out[self.uv_key][i, j] = torch.tensor([float(answer.uv[0]), float(answer.uv[1])])
+                    out[self.score_key][i, j] = confidence
+                    out[self.source_key][i, j] = schema.SOURCE_VLM
+                elif answer.uv is None and answer.description:
+                    out[self.uv_key][i, j] = _NAN
+                    out[self.score_key][i, j] = confidence
+                    out[self.source_key][i, j] = schema.SOURCE_VLM
+                    descriptions[i][j] = str(answer.description)
+                else:  # abstention, or coordinates outside the image: never coordinates
+                    out[self.uv_key][i, j] = _NAN
+                    out[self.score_key][i, j] = 0.0
+                    out[self.source_key][i, j] = schema.SOURCE_NONE
+        strings = {self.descriptions_key: descriptions, self.raw_text_key: texts}
+        return out, strings, calls, seconds
+
+
+class ToolCascade(Compose):
+    """Detector first, VLM locator only where the detector missed or is unsure.
+
+    A :class:`~torchrl.envs.Compose` of :class:`ObjectDetection` (``detector``),
+    optionally :class:`~talker_rl.transforms.DetectorDropout` (simulated
+    detector failure on a fraction of keyframes, for the robustness study) and
+    :class:`VLMLocator` (``vlm``) with ``threshold``: the VLM is called exactly
+    for the used slots whose detector source is 0 or score is below
+    ``threshold``. Source codes per slot: 1 detector, 2 VLM fallback, 0 none.
+    ``("evidence", "tool_calls")`` counts detector calls (one per keyframe
+    image) and VLM calls (one per fallback slot) cumulatively per episode;
+    ``("evidence", "tool_time")`` their wall time (order :data:`TOOL_NAMES`).
+
+    Args:
+        detector (DetectorBackend): the open-vocabulary detector backend.
+        vlm (LocatorBackend): the VLM locator backend.
+
+    Keyword Args:
+        threshold (float): fallback below this detector score. Default 0.3.
+        max_objects (int | None): slots ``K``. Default: the width of the queries.
+        max_matches (int): detector matches kept per slot. Default 4.
+        detector_dropout (float): probability of dropping the detector's
+            output on a keyframe. Default 0.
+        seed (int | None): seed of the dropout. Default 0.
+        **kwargs: keys, passed to both :class:`ObjectDetection` and
+            :class:`VLMLocator` (``image_key``, ``queries_key``, ``uv_key``, ...).
+
+    Raises:
+        ValueError: for a threshold outside ``[0, 1]``.
+
+    Examples:
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> from talker_rl.tools import ScriptedVLM, SegmentationOracle
+        >>> from talker_rl.transforms import InstructionParser, ToolCascade
+        >>> env = TransformedEnv(PointTabletopEnv(image_size=64), Compose(
+        ...     InstructionParser(max_objects=2),
+        ...     ToolCascade(SegmentationOracle(), ScriptedVLM(), threshold=0.5)))
+        >>> _ = env.set_seed(0)
+        >>> td = env.reset()
+        >>> print(td["evidence", "objects", "source"].tolist(), td["evidence", "tool_calls"].tolist())
+        [1, 0] [0, 1, 0]
+    """
+
+    def __init__(
+        self,
+        detector: DetectorBackend,
+        vlm: LocatorBackend,
+        *,
+        threshold: float = 0.3,
+        max_objects: int | None = None,
+        max_matches: int = 4,
+        detector_dropout: float = 0.0,
+        seed: int | None = 0,
+        **kwargs,
+    ) -> None:
+        if not 0.0 <= float(threshold) <= 1.0:
+            raise ValueError(f"threshold must be in [0, 1], got {threshold}.")
+        from talker_rl.transforms._robustness import DetectorDropout
+
+        common = {k: v for k, v in kwargs.items()}
+        detector_only = {
+            k: common.pop(k)
+            for k in ("matches_uv_key", "matches_score_key", "matches_mask_key")
+            if k in common
+        }
+        vlm_only = {k: common.pop(k) for k in ("descriptions_key", "raw_text_key") if k in common}
+        transforms = [
+            ObjectDetection(
+                detector, max_objects=max_objects, max_matches=max_matches, **common, **detector_only
+            )
+        ]
+        if detector_dropout > 0:
+            dropout_keys = {
+                k: v
+                for k, v in {**common, **detector_only}.items()
+                if k in (
+                    "uv_key", "score_key", "source_key", "matches_uv_key",
+                    "matches_score_key", "matches_mask_key", "keyframe_key",
+                )
+            }
+            transforms.append(DetectorDropout(detector_dropout, seed=seed, **dropout_keys))
+        transforms.append(VLMLocator(vlm, threshold=threshold, max_objects=max_objects, **common, **vlm_only))
+        super().__init__(*transforms)
+        self.threshold = float(threshold)
+
+    @property
+    def detection(self) -> ObjectDetection:
+        """The detector stage."""
+        return self.transforms[0]
+
+    @property
+    def locator(self) -> VLMLocator:
+        """The VLM fallback stage."""
+        return self.transforms[-1]

@@ -1,0 +1,128 @@
+"""Object queries from the task instruction."""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite
+from torchrl.envs.transforms import Transform
+
+from talker_rl import schema
+from talker_rl.tools._instructions import parse_instruction
+from talker_rl.transforms._gating import (
+    _flat_strings,
+    _leaf_spec,
+    _require,
+    _set_spec,
+    _string_spec,
+    _string_stack,
+)
+from talker_rl.transforms._keys import OBJECT_QUERIES_KEY
+
+__all__ = ["InstructionParser"]
+
+
+class InstructionParser(Transform):
+    """Parses the instruction into ``K`` object-query slots.
+
+    Reads ``"language_instruction"`` (a str per env) and writes::
+
+        "object_queries"            str  [*B, K]   NonTensorStack, "" in unused slots
+        ("evidence", "objects", "mask")  bool [*B, K]   slot holds a query
+
+    with the queries of :func:`~talker_rl.tools.parse_instruction` (target
+    first, then destination, then landmarks), truncated to ``max_objects``.
+    Parsing is cached per distinct text, so running it every step costs a
+    dictionary look-up. The queries are written at the root because torchrl
+    0.14.1's ParallelEnv cannot carry strings inside a sub-tensordict.
+
+    Keyword Args:
+        max_objects (int): the number of slots ``K``. Default 4.
+        on_error (Literal["raise", "empty"]): for an empty or unparseable
+            instruction: ``"raise"`` (default) the parser's ValueError,
+            ``"empty"`` no queries (every slot unused, so every tool abstains).
+        instruction_key (NestedKey): input. Default ``schema.INSTRUCTION_KEY``.
+        queries_key (NestedKey): output strings. Default ``"object_queries"``.
+        mask_key (NestedKey): output mask. Default ``schema.OBJECTS_MASK_KEY``.
+
+    Raises:
+        ValueError: for ``max_objects < 1``, an unknown ``on_error``, or (with
+            ``on_error="raise"``) an empty / unparseable instruction.
+        KeyError: when the instruction is missing.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from talker_rl.transforms import InstructionParser
+        >>> td = TensorDict({})
+        >>> _ = td.set_non_tensor("language_instruction", "put the white mug on the left plate")
+        >>> td = InstructionParser(max_objects=3)(td)
+        >>> print(td.get("object_queries").tolist(), td["evidence", "objects", "mask"].tolist())
+        ['white mug', 'left plate', ''] [True, True, False]
+    """
+
+    def __init__(
+        self,
+        *,
+        max_objects: int = 4,
+        on_error: Literal["raise", "empty"] = "raise",
+        instruction_key: NestedKey = schema.INSTRUCTION_KEY,
+        queries_key: NestedKey = OBJECT_QUERIES_KEY,
+        mask_key: NestedKey = schema.OBJECTS_MASK_KEY,
+    ) -> None:
+        if int(max_objects) < 1:
+            raise ValueError(f"max_objects must be >= 1, got {max_objects}.")
+        if on_error not in ("raise", "empty"):
+            raise ValueError(f"on_error must be 'raise' or 'empty', got {on_error!r}.")
+        super().__init__(in_keys=[instruction_key], out_keys=[queries_key, mask_key])
+        self.max_objects = int(max_objects)
+        self.on_error = on_error
+        self.instruction_key = instruction_key
+        self.queries_key = queries_key
+        self.mask_key = mask_key
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        _set_spec(observation_spec, self.queries_key, _string_spec(observation_spec, self.max_objects))
+        _set_spec(
+            observation_spec,
+            self.mask_key,
+            _leaf_spec(observation_spec, (self.max_objects,), torch.bool),
+        )
+        return observation_spec
+
+    def queries(self, text: str) -> list[str]:
+        """The ``K`` query slots of one instruction (``""`` in unused slots)."""
+        try:
+            found = parse_instruction(text)
+        except ValueError:
+            if self.on_error == "raise":
+                raise
+            found = []
+        found = found[: self.max_objects]
+        return found + [""] * (self.max_objects - len(found))
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        value = _require(self, next_tensordict, self.instruction_key, "instruction_key")
+        batch_shape = next_tensordict.batch_size
+        texts = tuple(str(text) for text in _flat_strings(value, batch_shape))
+        cached = self.__dict__.get("_cache")
+        if cached is None or cached[0] != (texts, tuple(batch_shape)):
+            rows = [self.queries(text) for text in texts]
+            mask = torch.tensor([[bool(q) for q in row] for row in rows], dtype=torch.bool)
+            # the instruction rarely changes: the outputs are built once per distinct batch
+            cached = (
+                (texts, tuple(batch_shape)),
+                _string_stack(rows, batch_shape),
+                mask.reshape(*batch_shape, self.max_objects).to(next_tensordict.device),
+            )
+            self.__dict__["_cache"] = cached
+        next_tensordict.set(self.queries_key, cached[1])
+        next_tensordict.set(self.mask_key, cached[2])
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)

@@ -1,0 +1,225 @@
+"""Spatial relations between the gripper(s) and the objects, and among the objects."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite
+
+from talker_rl import schema
+from talker_rl.transforms._gating import (
+    _DerivedEvidenceTransform,
+    _leaf_spec,
+    _require,
+    _set_spec,
+    _spec_shape,
+)
+from talker_rl.transforms._keys import (
+    GRIPPER_OBJECT_DEPTH_DIFF_KEY,
+    GRIPPER_OBJECT_OFFSET_KEY,
+    GRIPPER_OBJECT_RELATION_KEY,
+    OBJECT_OBJECT_DEPTH_DIFF_KEY,
+    OBJECT_OBJECT_OFFSET_KEY,
+    OBJECT_OBJECT_RELATION_KEY,
+)
+
+__all__ = [
+    "SpatialRelations",
+    "RELATION_UNKNOWN",
+    "RELATION_NEITHER",
+    "RELATION_LEFT",
+    "RELATION_RIGHT",
+    "RELATION_ABOVE",
+    "RELATION_BELOW",
+    "RELATION_NEARER",
+    "RELATION_FARTHER",
+]
+
+#: A relation code where either side lacks the evidence (NaN pixel or depth).
+RELATION_UNKNOWN: int = -1
+#: Within the dead zone: neither left nor right (above / below, nearer / farther).
+RELATION_NEITHER: int = 0
+#: Horizontal channel (0): the object is left (smaller u) / right of the reference.
+RELATION_LEFT: int = 1
+RELATION_RIGHT: int = 2
+#: Vertical channel (1): the object is above (smaller v, higher in the image) / below.
+RELATION_ABOVE: int = 1
+RELATION_BELOW: int = 2
+#: Depth channel (2): the object is nearer (larger relative depth) / farther.
+RELATION_NEARER: int = 1
+RELATION_FARTHER: int = 2
+
+
+def _codes(delta: torch.Tensor, dead_zone: float, negative: int, positive: int) -> torch.Tensor:
+    code = torch.full(delta.shape, RELATION_NEITHER, dtype=torch.int64, device=delta.device)
+    code = torch.where(delta < -dead_zone, torch.full_like(code, negative), code)
+    code = torch.where(delta > dead_zone, torch.full_like(code, positive), code)
+    return torch.where(torch.isnan(delta), torch.full_like(code, RELATION_UNKNOWN), code)
+
+
+def relation_codes(
+    offset: torch.Tensor, depth_diff: torch.Tensor, *, pixel_dead_zone: float, depth_dead_zone: float
+) -> torch.Tensor:
+    """Int64 ``[..., 3]`` codes (horizontal, vertical, depth) of offsets ``[..., 2]`` and depth differences ``[...]``."""
+    return torch.stack(
+        [
+            _codes(offset[..., 0], pixel_dead_zone, RELATION_LEFT, RELATION_RIGHT),
+            _codes(offset[..., 1], pixel_dead_zone, RELATION_ABOVE, RELATION_BELOW),
+            _codes(depth_diff, depth_dead_zone, RELATION_FARTHER, RELATION_NEARER),
+        ],
+        dim=-1,
+    )
+
+
+class SpatialRelations(_DerivedEvidenceTransform):
+    """Offsets, depth differences and qualitative relations of the evidence tuple.
+
+    Reads the gripper pixels ``[*B, A, 2]`` and depths ``[*B, A]``, the object
+    pixels ``[*B, K, 2]``, depths ``[*B, K]`` and slot mask ``[*B, K]``, and writes::
+
+        ("evidence", "relations", "gripper_object_offset")      float32 [*B, A, K, 2]
+        ("evidence", "relations", "gripper_object_depth_diff")  float32 [*B, A, K]
+        ("evidence", "relations", "gripper_object")             int64   [*B, A, K, 3]
+        ("evidence", "relations", "object_object_offset")       float32 [*B, K, K, 2]
+        ("evidence", "relations", "object_object_depth_diff")   float32 [*B, K, K]
+        ("evidence", "relations", "object_object")              int64   [*B, K, K, 3]
+
+    Offsets are ``object - gripper`` (``[i, j]``: ``object_i - object_j``) in
+    pixels, ``(du, dv)`` with ``v`` growing downwards. Depth differences are
+    ``object - reference`` in relative depth (1 = near), so a positive value
+    means the object is nearer to the camera. The relation codes per channel
+    (horizontal, vertical, depth) are :data:`RELATION_LEFT` / ``RIGHT``,
+    ``ABOVE`` / ``BELOW`` (in the image), ``NEARER`` / ``FARTHER``; within the
+    dead zones (``|du| <= pixel_dead_zone``, ``|dd| <= depth_dead_zone``) the
+    code is :data:`RELATION_NEITHER` (0); where evidence is missing (NaN: an
+    invisible gripper, an abstained or unused slot, a description without
+    coordinates) it is :data:`RELATION_UNKNOWN` (-1), and so is every relation
+    of an object with itself. Pure vectorised tensor work; on env steps where
+    no row is a keyframe the last relations are written again (their inputs
+    are carried forward unchanged; ``skip_non_keyframes=False`` recomputes).
+
+    Keyword Args:
+        pixel_dead_zone (float): pixels. Default 5.
+        depth_dead_zone (float): relative depth. Default 0.05.
+        gripper_uv_key, gripper_depth_key, objects_uv_key, objects_depth_key,
+        objects_mask_key (NestedKey): inputs; pass a depth key as ``None``
+            when there is no depth (differences NaN, depth codes -1).
+        gripper_object_offset_key, gripper_object_depth_diff_key,
+        gripper_object_key, object_object_offset_key,
+        object_object_depth_diff_key, object_object_key (NestedKey): outputs.
+        keyframe_key (NestedKey): keyframe flag. Default ``schema.KEYFRAME_KEY``.
+        skip_non_keyframes (bool): see above. Default True.
+
+    Raises:
+        ValueError: for negative dead zones.
+        KeyError: when an input is missing.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from talker_rl.transforms import SpatialRelations
+        >>> td = TensorDict({"evidence": {
+        ...     "gripper": {"uv": torch.tensor([[30.0, 20.0]]), "depth": torch.tensor([0.7])},
+        ...     "objects": {"uv": torch.tensor([[50.0, 22.0], [10.0, 40.0]]),
+        ...                 "depth": torch.tensor([0.6, 0.9]), "mask": torch.tensor([True, True])}}})
+        >>> td = SpatialRelations()(td)
+        >>> print(td["evidence", "relations", "gripper_object"].tolist())
+        [[[2, 0, 2], [1, 2, 1]]]
+    """
+
+    def __init__(
+        self,
+        *,
+        pixel_dead_zone: float = 5.0,
+        depth_dead_zone: float = 0.05,
+        gripper_uv_key: NestedKey = schema.GRIPPER_UV_KEY,
+        gripper_depth_key: NestedKey | None = schema.GRIPPER_DEPTH_KEY,
+        objects_uv_key: NestedKey = schema.OBJECTS_UV_KEY,
+        objects_depth_key: NestedKey | None = schema.OBJECTS_DEPTH_KEY,
+        objects_mask_key: NestedKey = schema.OBJECTS_MASK_KEY,
+        gripper_object_offset_key: NestedKey = GRIPPER_OBJECT_OFFSET_KEY,
+        gripper_object_depth_diff_key: NestedKey = GRIPPER_OBJECT_DEPTH_DIFF_KEY,
+        gripper_object_key: NestedKey = GRIPPER_OBJECT_RELATION_KEY,
+        object_object_offset_key: NestedKey = OBJECT_OBJECT_OFFSET_KEY,
+        object_object_depth_diff_key: NestedKey = OBJECT_OBJECT_DEPTH_DIFF_KEY,
+        object_object_key: NestedKey = OBJECT_OBJECT_RELATION_KEY,
+        keyframe_key: NestedKey = schema.KEYFRAME_KEY,
+        skip_non_keyframes: bool = True,
+    ) -> None:
+        if float(pixel_dead_zone) < 0 or float(depth_dead_zone) < 0:
+            raise ValueError(
+                f"dead zones must be >= 0, got pixel_dead_zone={pixel_dead_zone}, "
+                f"depth_dead_zone={depth_dead_zone}."
+            )
+        in_keys = [gripper_uv_key, objects_uv_key]
+        in_keys += [k for k in (gripper_depth_key, objects_depth_key) if k is not None]
+        self._outputs = (
+            gripper_object_offset_key,
+            gripper_object_depth_diff_key,
+            gripper_object_key,
+            object_object_offset_key,
+            object_object_depth_diff_key,
+            object_object_key,
+        )
+        super().__init__(
+            in_keys=in_keys,
+            out_keys=list(self._outputs),
+            keyframe_key=keyframe_key,
+            skip_non_keyframes=skip_non_keyframes,
+        )
+        self.pixel_dead_zone = float(pixel_dead_zone)
+        self.depth_dead_zone = float(depth_dead_zone)
+        self.gripper_uv_key = gripper_uv_key
+        self.gripper_depth_key = gripper_depth_key
+        self.objects_uv_key = objects_uv_key
+        self.objects_depth_key = objects_depth_key
+        self.objects_mask_key = objects_mask_key
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        a = int(_spec_shape(self, observation_spec, self.gripper_uv_key, "gripper_uv_key")[0])
+        k = int(_spec_shape(self, observation_spec, self.objects_uv_key, "objects_uv_key")[0])
+        shapes = [(a, k, 2), (a, k), (a, k, 3), (k, k, 2), (k, k), (k, k, 3)]
+        dtypes = [torch.float32, torch.float32, torch.int64] * 2
+        for key, shape, dtype in zip(self._outputs, shapes, dtypes):
+            _set_spec(observation_spec, key, _leaf_spec(observation_spec, shape, dtype))
+        return observation_spec
+
+    def _depth(self, td: TensorDictBase, key: NestedKey | None, arg: str, like: torch.Tensor):
+        if key is None:
+            return torch.full(like.shape[:-1], float("nan"), device=like.device)
+        return _require(self, td, key, arg).float()
+
+    def _compute_all(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        td = next_tensordict
+        g_uv = _require(self, td, self.gripper_uv_key, "gripper_uv_key").float()
+        o_uv = _require(self, td, self.objects_uv_key, "objects_uv_key").float().clone()
+        g_depth = self._depth(td, self.gripper_depth_key, "gripper_depth_key", g_uv)
+        o_depth = self._depth(td, self.objects_depth_key, "objects_depth_key", o_uv).clone()
+        mask = td.get(self.objects_mask_key, None)
+        if mask is not None:
+            mask = mask.bool()
+            o_uv = torch.where(mask[..., None], o_uv, torch.full_like(o_uv, float("nan")))
+            o_depth = torch.where(mask, o_depth, torch.full_like(o_depth, float("nan")))
+        g_offset = o_uv.unsqueeze(-3) - g_uv.unsqueeze(-2)  # [*B, A, K, 2]
+        g_diff = o_depth.unsqueeze(-2) - g_depth.unsqueeze(-1)  # [*B, A, K]
+        o_offset = o_uv.unsqueeze(-2) - o_uv.unsqueeze(-3)  # [*B, K, K, 2]
+        o_diff = o_depth.unsqueeze(-1) - o_depth.unsqueeze(-2)  # [*B, K, K]
+        k = o_uv.shape[-2]
+        eye = torch.eye(k, dtype=torch.bool, device=o_uv.device)
+        o_offset = torch.where(eye[..., None], torch.full_like(o_offset, float("nan")), o_offset)
+        o_diff = torch.where(eye, torch.full_like(o_diff, float("nan")), o_diff)
+        values = [
+            g_offset,
+            g_diff,
+            relation_codes(
+                g_offset, g_diff, pixel_dead_zone=self.pixel_dead_zone, depth_dead_zone=self.depth_dead_zone
+            ),
+            o_offset,
+            o_diff,
+            relation_codes(
+                o_offset, o_diff, pixel_dead_zone=self.pixel_dead_zone, depth_dead_zone=self.depth_dead_zone
+            ),
+        ]
+        for key, value in zip(self._outputs, values):
+            td.set(key, value)
+        return td
