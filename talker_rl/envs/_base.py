@@ -63,6 +63,37 @@ class MujocoTaskEnv(EnvBase):
     Subclasses call :meth:`_build_specs` at the end of ``__init__`` and
     implement the ``_sim_*`` hooks. ``self.mj_model`` / ``self.mj_data`` are the
     MuJoCo model and data being rendered.
+
+    Keyword Args:
+        image_size (int | tuple[int, int]): ``H`` (square) or ``(H, W)``. Default 128.
+        render (bool): render the evidence camera; ``False`` drops the image
+            keys (camera matrices stay) and makes no GL context. Default True.
+        depth (bool): also render metric depth. Default True.
+        segmentation (bool): also render instance segmentation. Default True.
+        shadows (bool): render shadows (about 10x slower on a CPU). Default False.
+        max_episode_steps (int): truncation horizon. Default 200.
+        terminate_on_success (bool): end the episode on success. Default True.
+        device: the TensorDict device. Default CPU.
+
+    Raises:
+        ValueError: for an image smaller than 8 x 8 pixels or ``max_episode_steps < 1``;
+            from :meth:`step`, for an action of the wrong shape or with NaN / inf
+            (the simulation is left untouched).
+        TypeError: for an ``image_size`` that is neither an int nor a pair.
+
+    Examples:
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> env = PointTabletopEnv(image_size=32)
+        >>> _ = env.set_seed(0)
+        >>> td = env.reset()
+        >>> td["observation", "image"].shape, td["camera", "intrinsics"][0, 2].item()
+        (torch.Size([3, 32, 32]), 15.5)
+        >>> td["language_instruction"], td.get("object_names").tolist()
+        ('pick up the red cube', ['red cube'])
+        >>> td = env.step(td.set("action", torch.zeros(4)))
+        >>> td["next", "success"].tolist(), td["next", "reward"].tolist()
+        ([False], [0.0])
+        >>> env.close()
     """
 
     #: MuJoCo model and data (set by subclasses).
