@@ -4,6 +4,8 @@ Subcommands:
     collect       scripted demonstrations on disk (resumable), with an MP4 of a demo
     data-engine   annotate saved demos with evidence and captions; print the data-engine table
     train-sft     supervised fine-tuning of the in-context policy on (annotated) demos
+    eval          success rates of a checkpoint over seeded episodes, overlay videos
+    quickstart    collect -> annotate -> train BC and In-Context -> eval -> report.md
     envs          list the env names every command accepts
 
 A missing optional dependency (e.g. transformers for train-sft) surfaces only
@@ -31,6 +33,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "annotate demos with evidence and captions, print the data-engine table",
     ),
     "train-sft": ("talker_rl.scripts.train_sft", "TrainSFTConfig", "supervised fine-tuning on demos"),
+    "eval": (
+        "talker_rl.scripts.evaluate",
+        "EvalConfig",
+        "success rate of a checkpoint over seeded episodes, overlay videos",
+    ),
+    "quickstart": (
+        "talker_rl.scripts.quickstart",
+        "QuickstartConfig",
+        "collect -> annotate -> train-sft -> eval, writes runs/quickstart/report.md",
+    ),
 }
 
 

@@ -1,5 +1,6 @@
 """Demonstrations on disk and data-engine statistics."""
 from talker_rl.data._demos import (
+    DecodeStrings,
     EPISODE_KEY,
     DemoWriter,
     EpisodeRecord,
@@ -10,6 +11,7 @@ from talker_rl.data._demos import (
 )
 
 __all__ = [
+    "DecodeStrings",
     "EPISODE_KEY",
     "DemoWriter",
     "EpisodeRecord",

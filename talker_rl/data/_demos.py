@@ -7,27 +7,38 @@ Layout of a demo directory::
     ...                        episode is either complete on disk or absent)
     DIR/storage/              all episodes in a TorchRL LazyMemmapStorage
                               (``storage.dumps``), rebuilt after collection
+    DIR/strings.json          the vocabulary of every string column (see below)
     DIR/manifest.json         env, seeds, per-episode success / steps / offset
 
 Episode ``i`` is always played with seed ``seed + i``, so an interrupted run
 that is started again skips the episodes already on disk and plays exactly the
 missing ones: nothing is duplicated or lost, and the result equals that of an
 uninterrupted run.
+
+Strings (instructions, object names, captions) are stored in the replay-buffer
+storage as int64 codes into ``strings.json``, and decoded back on every read
+by :class:`DecodeStrings`, the buffer's transform: torchrl 0.14.1's
+``LazyMemmapStorage`` keeps only the first string of a ``NonTensorStack``
+(``["a", "", "b"]`` reads back as ``["a", "a", "a"]``).
 """
 from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Sequence
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tensordict.utils import NestedKey, is_non_tensor
+from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
 
 __all__ = [
+    "DecodeStrings",
     "EPISODE_KEY",
     "EpisodeRecord",
     "DemoWriter",
@@ -42,6 +53,90 @@ EPISODE_KEY = "episode"
 _EPISODES = "episodes"
 _STORAGE = "storage"
 _MANIFEST = "manifest.json"
+_STRINGS = "strings.json"
+#: Root of the int64 string codes inside the storage.
+_CODES_KEY = "_string_codes"
+
+
+def _code_key(key: NestedKey) -> tuple[str, str]:
+    key = (key,) if isinstance(key, str) else tuple(key)
+    return (_CODES_KEY, "/".join(key))
+
+
+def _flatten(nested) -> list[str]:
+    if isinstance(nested, str):
+        return [nested]
+    return [item for part in nested for item in _flatten(part)]
+
+
+def _encode_strings(data: TensorDictBase) -> tuple[TensorDictBase, dict[str, list[str]]]:
+    """Replace every string leaf of ``data`` by int64 codes; return the vocabularies."""
+    vocabularies: dict[str, list[str]] = {}
+    string_keys = [
+        key for key in data.keys(include_nested=True, leaves_only=False)
+        if is_non_tensor(data.get(key))
+    ]
+    for key in string_keys:
+        value = data.get(key)
+        shape = tuple(value.batch_size)
+        flat = _flatten(value.tolist()) if hasattr(value, "tolist") else [value.data]
+        if len(flat) == 1 and len(shape) and shape[0] > 1:  # a NonTensorData broadcast over steps
+            flat = flat * int(torch.Size(shape).numel())
+        vocabulary = sorted(set(flat))
+        index = {text: i for i, text in enumerate(vocabulary)}
+        codes = torch.tensor([index[text] for text in flat], dtype=torch.int64).reshape(shape)
+        name = _code_key(key)[1]
+        vocabularies[name] = vocabulary
+        data = data.exclude(key)
+        data.set(_code_key(key), codes)
+    return data, vocabularies
+
+
+class DecodeStrings(Transform):
+    """Turn the int64 string codes of a demo storage back into strings.
+
+    The transform of the replay buffer returned by :func:`load_demos`: every
+    read (``sample()``, ``rb[idx]``) gets its instructions, object names and
+    captions back as ``NonTensorStack`` leaves at their original keys.
+
+    Args:
+        vocabularies: ``{"key/path": [str, ...]}``, as in ``strings.json``.
+    """
+
+    def __init__(self, vocabularies: dict[str, Sequence[str]]) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.vocabularies = {name: list(words) for name, words in vocabularies.items()}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        codes = tensordict.get(_CODES_KEY, None)
+        if codes is None:
+            return tensordict
+        tensordict = tensordict.exclude(_CODES_KEY)
+        for name, vocabulary in self.vocabularies.items():
+            ids = codes.get(name, None)
+            if ids is None:
+                continue
+            words = [vocabulary[i] for i in ids.reshape(-1).tolist()]
+            nested = torch.arange(len(words)).reshape(ids.shape).tolist() if ids.ndim else 0
+            strings = _nest(words, nested)
+            key = tuple(name.split("/"))
+            if ids.ndim == 0:
+                tensordict.set_non_tensor(key, strings)
+            else:
+                tensordict.set(key, NonTensorStack.from_list(strings))
+        return tensordict
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+def _nest(words: list[str], positions):
+    if isinstance(positions, int):
+        return words[positions]
+    return [_nest(words, p) for p in positions]
 
 
 @dataclass
@@ -155,7 +250,9 @@ class DemoWriter:
         indices = self.completed()
         if not indices:
             raise ValueError(f"{self.root} holds no complete episode to consolidate.")
-        data = torch.cat([load_episode(self.root, i) for i in indices], dim=0)
+        data = torch.cat([load_episode(self.root, i).to_tensordict() for i in indices], dim=0)
+        data, vocabularies = _encode_strings(data)
+        (self.root / _STRINGS).write_text(json.dumps(vocabularies))
         storage_dir = self.root / _STORAGE
         if storage_dir.exists():
             shutil.rmtree(storage_dir)
@@ -223,7 +320,8 @@ def load_demos(
 
     Returns:
         The replay buffer over ``root/storage`` (memory-mapped: nothing is
-        copied into RAM until sampled).
+        copied into RAM until sampled), whose :class:`DecodeStrings`
+        transform restores the string columns on every read.
 
     Raises:
         FileNotFoundError: when ``root`` is not a demo directory.
@@ -254,7 +352,8 @@ def load_demos(
         sampler = sampler_factory()
     elif slice_len is not None:
         sampler = SliceSampler(slice_len=int(slice_len), traj_key=EPISODE_KEY, strict_length=False)
-    kwargs = {"storage": storage, "batch_size": batch_size}
+    vocabularies = json.loads((root / _STRINGS).read_text()) if (root / _STRINGS).exists() else {}
+    kwargs = {"storage": storage, "batch_size": batch_size, "transform": DecodeStrings(vocabularies)}
     if sampler is not None:
         kwargs["sampler"] = sampler
     return TensorDictReplayBuffer(**kwargs)

@@ -116,3 +116,26 @@ def test_cli_rejects_bad_values(capsys):
     with pytest.raises(SystemExit):
         main(["collect", "--episodes", "0"])
     assert "episodes must be >= 1" in capsys.readouterr().err
+
+
+def test_per_step_strings_survive_the_storage(tmp_path):
+    # torchrl 0.14.1's LazyMemmapStorage alone would return the first string at every step
+    from tensordict import NonTensorStack
+
+    from talker_rl.testing import PointTabletopEnv
+
+    env = PointTabletopEnv(image_size=16, render=False)
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    env.set_seed(0)
+    rollout = env.rollout(4)
+    captions = ["<spatial>a</spatial>", "", "<spatial>b</spatial>", ""]
+    rollout.set(schema.CAPTION_KEY, NonTensorStack(*captions))
+    writer.write_episode(0, rollout)
+    writer.consolidate()
+    rb = load_demos(tmp_path, batch_size=2)
+    data = rb[:]
+    assert list(data[schema.CAPTION_KEY]) == captions
+    assert data.get(schema.OBJECT_NAMES_KEY).tolist() == [["red cube"]] * 4
+    assert set(data[schema.INSTRUCTION_KEY]) == {"pick up the red cube"}
+    assert set(rb.sample()[schema.CAPTION_KEY]) <= set(captions)
+    env.close()

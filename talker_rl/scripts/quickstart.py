@@ -1,0 +1,319 @@
+"""``talker-rl quickstart``: the first end-to-end run, env -> evidence -> captions -> policy -> evaluation.
+
+Reads top to bottom: the arguments, then :func:`run`, five stages under
+``--out`` (default ``runs/quickstart``), each reusing what a previous run of
+the same command left there:
+
+1. **collect**: ``--demos`` scripted-expert episodes of ``--env``
+   (:func:`talker_rl.scripts.collect.collect`) -> ``<out>/demos``.
+2. **annotate**: the evidence pipeline (simulator oracles, keyframe gate)
+   and the caption renderer on every demo step (:func:`annotate_demos`)
+   -> ``<out>/demos-annotated`` (the same episodes with ``"caption"``) and
+   its ``annotation.json``, plus the data-engine statistics.
+3. **train-sft**: two policies of the same size and steps
+   (:func:`talker_rl.scripts.train_sft.run`): *BC* on the plain demos (empty
+   captions) -> ``<out>/bc``, and *In-Context* on the annotated demos
+   (scheme ``inject-action-only``) -> ``<out>/in-context``; with
+   ``--gen-cot`` also *Gen-CoT* (scheme ``generate``) -> ``<out>/gen-cot``.
+4. **eval**: each policy on ``--eval-episodes`` seeded episodes in the same
+   harness (:func:`talker_rl.scripts.evaluate.evaluate`), one overlay video
+   of the In-Context policy.
+5. **report**: ``<out>/report.md``: the result table (success rate with its
+   95 % Wilson interval, steps, tool calls, decision latency), the overlay
+   video, the data-engine table, and the exact settings.
+
+The defaults (robosuite Lift, 20 demos at 96 px, a width-64 2-layer policy,
+2000 training steps per policy, 10 evaluation episodes of at most 120 steps
+per policy) take about 12 minutes on 2 CPU cores (measured: collect 2.5 min,
+evaluation 2 min per policy, training about 0.08 s per step); the
+policies are small and briefly trained, so expect low success rates: the
+run shows the pipeline working end to end, not the paper's numbers.
+``--tiny`` shrinks the model and the steps for tests and smoke runs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from talker_rl.envs._registry import DEFAULT_ENV
+
+__all__ = ["QuickstartConfig", "annotate_demos", "format_report", "run", "add_arguments"]
+
+_TINY_MODEL = {"hidden_size": 32, "num_layers": 1, "num_heads": 2, "image_patch_size": 4, "image_grid_size": 2}
+
+
+@dataclass
+class QuickstartConfig:
+    """Arguments of ``talker-rl quickstart``."""
+
+    env: str = DEFAULT_ENV
+    """env name as family:task (see `talker-rl envs`)"""
+    out: str = "runs/quickstart"
+    """output directory (demos, policies, evaluations, report.md)"""
+    demos: int = 20
+    """scripted demonstrations to collect"""
+    image_size: int = 96
+    """evidence camera size in pixels (demos, training and evaluation)"""
+    steps: int = 2000
+    """train-sft optimizer steps per policy"""
+    batch_size: int = 16
+    """train-sft batch size"""
+    chunk_size: int = 8
+    """actions per decision"""
+    eval_episodes: int = 10
+    """evaluation episodes per policy (seeds eval_seed + i)"""
+    eval_seed: int = 10000
+    """base seed of the evaluation episodes (held out from the demo seeds)"""
+    max_steps: int = 120
+    """policy steps per evaluation episode (0: the env's horizon; the Lift expert needs about 60)"""
+    hidden_size: int = 64
+    """width of the policy's language model (train-sft --hidden-size)"""
+    num_layers: int = 2
+    """layers of the policy's language model (train-sft --num-layers)"""
+    period: int = 10
+    """keyframe period of the evidence pipeline in steps"""
+    gen_cot: bool = False
+    """also train and evaluate the Gen-CoT baseline (scheme generate)"""
+    tiny: bool = False
+    """tiny model (width 32, 1 layer, 4 image tokens) for tests and smoke runs; overrides hidden_size/num_layers"""
+    seed: int = 0
+    """seed of the demos (episode i: seed + i), the annotation and the weights"""
+    threads: int = 0
+    """torch intra-op threads (0: leave torch's default)"""
+
+    def __post_init__(self) -> None:
+        for name in ("demos", "steps", "batch_size", "chunk_size", "eval_episodes", "hidden_size", "num_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        for name in ("max_steps", "period", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
+        if self.hidden_size % 2:
+            raise ValueError(f"hidden_size must be even (2 attention heads), got {self.hidden_size}.")
+        if self.image_size < 16:
+            raise ValueError(f"image_size must be >= 16 pixels, got {self.image_size}.")
+
+
+def annotate_demos(source: str | Path, target: str | Path, *, annotation: dict) -> dict:
+    """Write the demos of ``source`` again under ``target`` with one caption per step.
+
+    Each stored episode goes through the evidence pipeline and the caption
+    renderer built by :func:`talker_rl.scripts.evaluate.build_evidence` from
+    ``annotation`` (the same objects the evaluation wraps the env with), and
+    is stored with its ``schema.CAPTION_KEY`` (``""`` on non-keyframes with
+    ``non_keyframe="empty"``). ``annotation`` is recorded in
+    ``<target>/annotation.json``, which is how :func:`~talker_rl.scripts.evaluate.evaluate`
+    finds the evidence configuration of a policy trained on ``target``.
+
+    Args:
+        source: a demo directory written by ``talker-rl collect``.
+        target: the annotated copy (replaced if it exists).
+
+    Keyword Args:
+        annotation (dict): :class:`~talker_rl.scripts.data_engine.DataEngineConfig`
+            fields (``backend``, ``period``, ``cascade``, ``seed``, ``pool_size``, ...).
+
+    Returns:
+        The data-engine statistics (:meth:`DataEngineStats.summary`) plus
+        ``"table"`` (formatted) and ``"examples"`` (three captions).
+
+    Raises:
+        FileNotFoundError: when ``source`` is not a demo directory.
+        ValueError: for an annotation that is not a data-engine config.
+
+    Examples:
+        >>> stats = annotate_demos("demos/robosuite-Lift", "demos/robosuite-Lift-annotated",
+        ...                        annotation={"period": 10})  # doctest: +SKIP
+    """
+    import torch
+    from tensordict import NonTensorStack
+
+    from talker_rl import schema
+    from talker_rl.data import EPISODE_KEY, DemoWriter, iter_episodes, read_manifest
+    from talker_rl.data._engine_stats import DataEngineStats, caption_list, format_table
+    from talker_rl.scripts.evaluate import ANNOTATION_FILE, build_evidence
+
+    manifest = read_manifest(source)
+    annotation = {k: v for k, v in annotation.items() if k not in ("demos", "out")}
+    transforms = build_evidence(annotation)
+    renderer = transforms[-1]
+    target = Path(target)
+    if target.exists():
+        shutil.rmtree(target)
+    writer = DemoWriter(target, env_name=manifest["env"], seed=manifest["seed"])
+    stats = DataEngineStats()
+    examples: list[str] = []
+    for record, episode in zip(manifest["episodes"], iter_episodes(source)):
+        episode = episode.to_tensordict()
+        with torch.no_grad():
+            annotated = transforms(episode.clone())
+        stats.add_episode(annotated, renderer.engine)
+        captions = caption_list(annotated.get(schema.CAPTION_KEY))
+        examples += [c for c in captions if c][: max(0, 3 - len(examples))]
+        stored = episode.exclude(EPISODE_KEY)
+        stored.set(schema.CAPTION_KEY, NonTensorStack(*captions))
+        writer.write_episode(record["index"], stored)
+    writer.consolidate()
+    (target / ANNOTATION_FILE).write_text(json.dumps(annotation, indent=1))
+    stats.record_filter(renderer.engine)
+    summary = stats.summary()
+    summary.update(table=format_table(summary, title=manifest["env"]), examples=examples)
+    return summary
+
+
+def _interval(task: dict) -> str:
+    low, high = task["ci95"]
+    return f"{100 * task['success_rate']:.0f} % [{100 * low:.0f}, {100 * high:.0f}]"
+
+
+def format_report(config: QuickstartConfig, results: dict[str, dict], engine: dict, *, video: str | None,
+                  seconds: dict[str, float]) -> str:
+    """The Markdown of ``report.md``: result table, video, data-engine table, settings.
+
+    Args:
+        config (QuickstartConfig): the run's arguments.
+        results (dict[str, dict]): policy label -> :func:`~talker_rl.scripts.evaluate.evaluate` results.
+        engine (dict): the data-engine statistics (with ``"table"``).
+
+    Keyword Args:
+        video (str, optional): path of the overlay video, relative to the report.
+        seconds (dict[str, float]): wall time per stage.
+
+    Examples:
+        >>> task = {"episodes": 10, "successes": 5, "success_rate": 0.5, "ci95": [0.237, 0.763], "mean_steps": 90.0,
+        ...         "mean_tool_calls": 12.0, "decision_ms": 20.0, "step_ms": 50.0}
+        >>> text = format_report(QuickstartConfig(), {"BC": {"tasks": {"robosuite:Lift": task}}},
+        ...                      {"table": "..."}, video=None, seconds={})
+        >>> [line for line in text.splitlines() if line.startswith("| BC")]
+        ['| BC | robosuite:Lift | 5/10 | 50 % [24, 76] | 90.0 | 12.0 | 20.0 | 50.0 |']
+    """
+    lines = [
+        "# talker-rl quickstart",
+        "",
+        f"Env `{config.env}`, {config.demos} scripted demos at {config.image_size} px, "
+        f"{config.steps} train-sft steps per policy, {config.eval_episodes} evaluation episodes per policy "
+        f"(seeds {config.eval_seed} + i, greedy actions).",
+        "",
+        "## Results",
+        "",
+        "| policy | task | successes | success rate [95 % CI] | mean steps | tool calls / episode "
+        "| decision latency (ms) | env step incl. tools (ms) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, result in results.items():
+        for task_name, task in result["tasks"].items():
+            lines.append(
+                f"| {label} | {task_name} | {task['successes']}/{task['episodes']} | {_interval(task)} | "
+                f"{task['mean_steps']:.1f} | {task['mean_tool_calls']:.1f} | {task['decision_ms']:.1f} | "
+                f"{task['step_ms']:.1f} |"
+            )
+    lines += [
+        "",
+        "Success-rate intervals are Wilson score intervals. Decision latency: mean wall time of one policy "
+        "forward (one action chunk; Gen-CoT includes writing its evidence). Env step: mean wall time of one "
+        "env step including the evidence tools on keyframes.",
+        "",
+    ]
+    if video:
+        lines += [
+            "## Overlay video",
+            "",
+            f"[{video}]({video}): magenta = gripper, green = object located by the detector, orange = VLM "
+            "fallback, grey = abstained; a yellow border marks keyframes (the tools ran); the caption the policy "
+            "read is printed below the image; SUCCESS / FAILURE on the last frame.",
+            "",
+        ]
+    lines += ["## Data engine", "", "```", str(engine.get("table", "")).rstrip(), "```", ""]
+    if engine.get("examples"):
+        lines += ["Example captions:", ""] + [f"- `{c}`" for c in engine["examples"]] + [""]
+    if seconds:
+        lines += ["## Time per stage (s)", "", "| " + " | ".join(seconds) + " |",
+                  "|" + "---|" * len(seconds), "| " + " | ".join(f"{v:.0f}" for v in seconds.values()) + " |", ""]
+    lines += ["## Settings", "", "```json", json.dumps(asdict(config), indent=1), "```", ""]
+    return "\n".join(lines)
+
+
+def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
+    """Collect, annotate, train BC and In-Context (and Gen-CoT), evaluate, write ``report.md``.
+
+    Returns:
+        ``{"report", "results" (label -> task table), "video", "data_engine", "seconds"}``.
+
+    Raises:
+        ValueError: for an unknown env name (from :func:`~talker_rl.envs.make_env`).
+    """
+    import torch
+
+    from talker_rl.scripts.collect import CollectConfig, collect
+    from talker_rl.scripts.evaluate import evaluate
+    from talker_rl.scripts.train_sft import TrainSFTConfig
+    from talker_rl.scripts.train_sft import run as train
+
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+
+    tick = time.perf_counter()
+    demos = out / "demos"
+    collected = collect(
+        CollectConfig(env=config.env, episodes=config.demos, out=str(demos), seed=config.seed,
+                      image_size=config.image_size, videos=0, logger="none"),
+        progress=progress,
+    )
+    seconds["collect"] = time.perf_counter() - tick
+
+    tick = time.perf_counter()
+    annotation = {"backend": "oracle", "period": config.period, "seed": config.seed, "invalid": "abstain"}
+    engine = annotate_demos(demos, out / "demos-annotated", annotation=annotation)
+    (out / "data_engine.json").write_text(json.dumps(engine, indent=1, default=str))
+    seconds["annotate"] = time.perf_counter() - tick
+
+    model = _TINY_MODEL if config.tiny else {"hidden_size": config.hidden_size, "num_layers": config.num_layers,
+                                              "num_heads": 2}
+    runs = {"BC": (demos, "inject-action-only", "bc"), "In-Context": (out / "demos-annotated", "inject-action-only", "in-context")}
+    if config.gen_cot:
+        runs["Gen-CoT"] = (out / "demos-annotated", "generate", "gen-cot")
+    results: dict[str, dict] = {}
+    video = None
+    for label, (data, scheme, name) in runs.items():
+        tick = time.perf_counter()
+        trained = train(
+            TrainSFTConfig(demos=str(data), scheme=scheme, out=str(out / name), steps=config.steps,
+                           batch_size=config.batch_size, chunk_size=config.chunk_size, seed=config.seed,
+                           warmup_steps=min(50, config.steps // 10), checkpoint_every=max(config.steps, 1),
+                           keep_checkpoints=1, logger="csv", **model),
+            progress=progress,
+        )
+        seconds[f"train {label}"] = time.perf_counter() - tick
+        tick = time.perf_counter()
+        results[label] = evaluate(
+            trained["policy"], env=config.env, episodes=config.eval_episodes, seed=config.eval_seed,
+            max_steps=config.max_steps, videos=1 if label == "In-Context" else 0, out=out / f"eval-{name}",
+            progress=progress,
+        )
+        seconds[f"eval {label}"] = time.perf_counter() - tick
+        if label == "In-Context" and results[label]["videos"]:
+            video = str(Path(results[label]["videos"][0]).relative_to(out))
+    report = format_report(config, results, engine, video=video, seconds=seconds)
+    (out / "report.md").write_text(report)
+    return {
+        "report": str(out / "report.md"),
+        "results": {label: r["tasks"] for label, r in results.items()},
+        "video": None if video is None else str(out / video),
+        "data_engine": {k: v for k, v in engine.items() if k not in ("table", "examples")},
+        "demo_success_rate": collected["success_rate"],
+        "seconds": seconds,
+        "table": report.split("## Results", 1)[1].split("Success-rate intervals", 1)[0].strip(),
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from talker_rl.scripts._args import add_dataclass_arguments
+
+    add_dataclass_arguments(parser, QuickstartConfig)

@@ -1,0 +1,63 @@
+"""quickstart: the whole path (collect -> annotate -> train-sft -> eval -> report) on the point env, tiny settings."""
+import json
+import time
+
+import pytest
+import torch
+
+from talker_rl import schema
+from talker_rl.data import load_demos, load_episode, read_manifest
+from talker_rl.scripts.quickstart import QuickstartConfig, annotate_demos, run
+
+
+def test_tiny_quickstart_writes_the_report(tmp_path):
+    start = time.perf_counter()
+    config = QuickstartConfig(env="testing:point", out=str(tmp_path / "qs"), demos=3, image_size=32, steps=10,
+                              batch_size=8, chunk_size=4, eval_episodes=2, max_steps=8, tiny=True, threads=1)
+    summary = run(config, progress=False)
+    assert time.perf_counter() - start < 60
+    report = (tmp_path / "qs" / "report.md").read_text()
+    rows = [line for line in report.splitlines() if line.startswith("| BC |") or line.startswith("| In-Context |")]
+    assert len(rows) == 2
+    for label, tasks in summary["results"].items():
+        task = tasks["testing:point"]
+        assert task["episodes"] == 2
+        assert f"| {task['successes']}/2 |" in next(r for r in rows if r.startswith(f"| {label} |"))
+    assert summary["results"]["BC"]["testing:point"]["mean_tool_calls"] == 0
+    assert summary["results"]["In-Context"]["testing:point"]["mean_tool_calls"] > 0
+    assert "Detector success rate (%)" in report and "## Overlay video" in report
+    assert summary["video"].endswith(".mp4") and (tmp_path / "qs" / summary["video"].split("qs/", 1)[1]).is_file()
+    assert summary["demo_success_rate"] == 1.0  # the point expert always succeeds
+    # the In-Context policy's eval used the annotation it was trained on
+    results = json.loads((tmp_path / "qs" / "eval-in-context" / "results.json").read_text())
+    assert results["protocol"]["annotation"] == json.loads(
+        (tmp_path / "qs" / "demos-annotated" / "annotation.json").read_text())
+
+
+def test_annotate_demos_keeps_the_episodes_and_adds_captions(tmp_path):
+    from talker_rl.scripts.collect import CollectConfig, collect
+
+    collect(CollectConfig(env="testing:point", episodes=2, out=str(tmp_path / "d"), image_size=32, logger="none",
+                          videos=0), progress=False)
+    stats = annotate_demos(tmp_path / "d", tmp_path / "a", annotation={"period": 4})
+    plain, annotated = load_demos(tmp_path / "d")[:], load_demos(tmp_path / "a")[:]
+    assert read_manifest(tmp_path / "a")["episodes"] == read_manifest(tmp_path / "d")["episodes"]
+    assert torch.equal(plain[schema.ACTION_KEY], annotated[schema.ACTION_KEY])
+    captions = [c for i in (0, 1) for c in load_episode(tmp_path / "a", i)[schema.CAPTION_KEY]]
+    assert captions[0].startswith("<spatial>")  # the first frame is a keyframe
+    assert "" in captions  # non-keyframes: nothing injected
+    steps = read_manifest(tmp_path / "a")["episodes"][0]["steps"]
+    assert sum(bool(c) for c in captions[:steps]) >= len(range(0, steps, 4))
+    assert stats["episodes"] == 2 and stats["annotated_keyframes"] == sum(bool(c) for c in captions)
+    with pytest.raises(FileNotFoundError, match="is not a demo directory"):
+        annotate_demos(tmp_path / "nothing", tmp_path / "b", annotation={})
+
+
+def test_load_demos_keeps_per_step_captions(tmp_path):
+    from talker_rl.scripts.collect import CollectConfig, collect
+
+    collect(CollectConfig(env="testing:point", episodes=1, out=str(tmp_path / "d"), image_size=32, logger="none",
+                          videos=0), progress=False)
+    annotate_demos(tmp_path / "d", tmp_path / "a", annotation={"period": 4})
+    expected = list(load_episode(tmp_path / "a", 0)[schema.CAPTION_KEY])
+    assert list(load_demos(tmp_path / "a")[:][schema.CAPTION_KEY]) == expected
