@@ -42,6 +42,7 @@ __all__ = [
     "EPISODE_KEY",
     "EpisodeRecord",
     "DemoWriter",
+    "iter_episodes",
     "load_demos",
     "load_episode",
     "read_manifest",
