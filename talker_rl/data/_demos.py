@@ -2,43 +2,67 @@
 
 Layout of a demo directory::
 
-    DIR/episodes/ep_000000/   one episode, a memory-mapped TensorDict [T]
-    DIR/episodes/ep_000001/   (written to a temporary name, then renamed: an
-    ...                        episode is either complete on disk or absent)
-    DIR/storage/              all episodes in a TorchRL LazyMemmapStorage
-                              (``storage.dumps``), rebuilt after collection
-    DIR/strings.json          the vocabulary of every string column (see below)
-    DIR/manifest.json         env, seeds, per-episode success / steps / offset
+    DIR/storage/              every consolidated episode, in one block (below)
+    DIR/episodes/ep_000000/   episode.json (index, seed, steps, success); until the
+    DIR/episodes/ep_000001/   next consolidation, also the episode's own block
+    ...                       (written to a temporary name, then renamed: an episode
+                              is either complete on disk or absent)
+    DIR/manifest.json         env, seeds, per-episode success / steps, and the
+                              episodes the storage holds
+
+A *block* holds every value once::
+
+    BLOCK/rows/         memory-mapped TensorDict [N], one row per step: the root
+                        entries and the ("next", ...) entries that are not simply
+                        the root entry of the following step (reward, done, ...)
+    BLOCK/final/        memory-mapped TensorDict [E]: the ("next", ...) entries
+                        left out of the rows, at the last step of each episode
+    BLOCK/block.json    the ("next", key) entries rebuilt on read, the dtype of
+                        every compacted column, the string vocabularies and the
+                        episodes (index, first row, steps)
+
+Three things keep it small, and every read undoes them, so that readers get the
+values the writer was given:
+
+* ``("next", key)`` equal to ``key`` one row later within the episode (the
+  observations of a rollout) is stored once: :class:`DemoStorage` rebuilds it
+  from the following row, or from ``final`` at an episode's last step.
+* Integer image columns (the instance segmentation, int64 in the key contract)
+  are stored in the smallest integer dtype that holds their values and
+  restored to their dtype on read.
+* Strings (instructions, object names, captions) are stored as integer codes
+  into the block's vocabularies (a string column and its ``("next", ...)``
+  twin share one), and decoded back on every read by :class:`DecodeStrings`,
+  the buffer's transform: torchrl 0.14.1's ``LazyMemmapStorage`` keeps only
+  the first string of a ``NonTensorStack`` (``["a", "", "b"]`` reads back as
+  ``["a", "a", "a"]``).
 
 Episode ``i`` is always played with seed ``seed + i``, so an interrupted run
 that is started again skips the episodes already on disk and plays exactly the
 missing ones: nothing is duplicated or lost, and the result equals that of an
-uninterrupted run.
-
-Strings (instructions, object names, captions) are stored in the replay-buffer
-storage as int64 codes into ``strings.json``, and decoded back on every read
-by :class:`DecodeStrings`, the buffer's transform: torchrl 0.14.1's
-``LazyMemmapStorage`` keeps only the first string of a ``NonTensorStack``
-(``["a", "", "b"]`` reads back as ``["a", "a", "a"]``).
+uninterrupted run. Directories written by earlier versions (full episodes
+under ``episodes/`` beside a ``LazyMemmapStorage`` dump in ``storage/``) are
+still read, and rewritten in this layout by the next :meth:`DemoWriter.consolidate`.
 """
 from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Sequence
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, is_non_tensor
+from torchrl.data import TensorStorage
 from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
 
 __all__ = [
     "DecodeStrings",
+    "DemoStorage",
     "EPISODE_KEY",
     "EpisodeRecord",
     "DemoWriter",
@@ -54,14 +78,31 @@ EPISODE_KEY = "episode"
 _EPISODES = "episodes"
 _STORAGE = "storage"
 _MANIFEST = "manifest.json"
-_STRINGS = "strings.json"
-#: Root of the int64 string codes inside the storage.
+_RECORD = "episode.json"
+_BLOCK = "block.json"
+_ROWS = "rows"
+_FINAL = "final"
+#: Root of the integer string codes inside a block.
 _CODES_KEY = "_string_codes"
+#: Integer columns with at least this many values per step are stored compactly
+#: (images such as the segmentation; scalars like the episode index are not).
+_COMPACT_MIN_VALUES = 64
+_INT_DTYPES = (torch.int8, torch.uint8, torch.int16, torch.int32, torch.int64)
+# Written by versions before the block layout.
+_LEGACY_STRINGS = "strings.json"
+_LEGACY_EPISODE_META = "meta.json"
+
+
+def _key_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _path(key: NestedKey) -> str:
+    return "/".join(_key_tuple(key))
 
 
 def _code_key(key: NestedKey) -> tuple[str, str]:
-    key = (key,) if isinstance(key, str) else tuple(key)
-    return (_CODES_KEY, "/".join(key))
+    return (_CODES_KEY, _path(key))
 
 
 def _flatten(nested) -> list[str]:
@@ -71,25 +112,35 @@ def _flatten(nested) -> list[str]:
 
 
 def _encode_strings(data: TensorDictBase) -> tuple[TensorDictBase, dict[str, list[str]]]:
-    """Replace every string leaf of ``data`` by int64 codes; return the vocabularies."""
-    vocabularies: dict[str, list[str]] = {}
+    """Replace every string leaf of ``data`` by int64 codes; return the vocabularies.
+
+    A column and its ``("next", ...)`` twin share one vocabulary, so that equal
+    strings get equal codes (and the twin can be rebuilt from the next row).
+    """
     string_keys = [
         key for key in data.keys(include_nested=True, leaves_only=False)
         if is_non_tensor(data.get(key))
     ]
+    flats: dict[str, list[str]] = {}
+    shapes: dict[str, tuple[int, ...]] = {}
     for key in string_keys:
         value = data.get(key)
         shape = tuple(value.batch_size)
         flat = _flatten(value.tolist()) if hasattr(value, "tolist") else [value.data]
         if len(flat) == 1 and len(shape) and shape[0] > 1:  # a NonTensorData broadcast over steps
             flat = flat * int(torch.Size(shape).numel())
-        vocabulary = sorted(set(flat))
-        index = {text: i for i, text in enumerate(vocabulary)}
-        codes = torch.tensor([index[text] for text in flat], dtype=torch.int64).reshape(shape)
-        name = _code_key(key)[1]
-        vocabularies[name] = vocabulary
+        flats[_path(key)] = flat
+        shapes[_path(key)] = shape
+    vocabularies: dict[str, list[str]] = {}
+    for name, flat in flats.items():
+        twin = name[len("next/"):] if name.startswith("next/") else "next/" + name
+        vocabularies[name] = sorted(set(flat) | set(flats.get(twin, ())))
+    for key in string_keys:
+        name = _path(key)
+        index = {text: i for i, text in enumerate(vocabularies[name])}
+        codes = torch.tensor([index[text] for text in flats[name]], dtype=torch.int64)
         data = data.exclude(key)
-        data.set(_code_key(key), codes)
+        data.set(_code_key(key), codes.reshape(shapes[name]))
     return data, vocabularies
 
 
@@ -140,6 +191,202 @@ def _nest(words: list[str], positions):
     return [_nest(words, p) for p in positions]
 
 
+class DemoStorage(TensorStorage):
+    """A TorchRL :class:`~torchrl.data.TensorStorage` over a demo block that
+    rebuilds, on every read, what the writer left out.
+
+    The rows ``[N]`` hold one entry per step; every read (``get``, ``storage[idx]``,
+    and so ``rb.sample()`` and ``rb[idx]``) returns them with
+
+    * each ``("next", key)`` of ``next_keys`` rebuilt: the row's successor's
+      ``key`` inside an episode, ``final[e][key]`` at the last step of episode
+      ``e`` (rows are grouped by episode, in order, as ``episode_key`` says);
+    * each column of ``dtypes`` cast back to its dtype.
+
+    Nothing is copied before a read: the rows stay memory-mapped.
+
+    Args:
+        rows (TensorDictBase): ``[N]``, the stored rows (with ``episode_key``).
+        final (TensorDictBase): ``[E]``, the ``key`` entries of ``next_keys``
+            at the last step of each of the ``E`` episodes.
+
+    Keyword Args:
+        next_keys (Sequence[tuple[NestedKey, NestedKey]]): ``(next_key, key)``
+            pairs; ``next_key`` is rebuilt from ``key``.
+        dtypes (Mapping[NestedKey, torch.dtype]): the dtype each compacted
+            column is restored to.
+        episode_key (NestedKey): the per-row episode index. Default ``"episode"``.
+
+    Raises:
+        ValueError: when ``final`` does not hold one row per episode of ``rows``.
+
+    Examples:
+        >>> rows = TensorDict({"obs": torch.tensor([0, 1, 2, 10, 11]),
+        ...                    "episode": torch.tensor([0, 0, 0, 1, 1])}, batch_size=[5])
+        >>> final = TensorDict({"obs": torch.tensor([3, 12])}, batch_size=[2])
+        >>> storage = DemoStorage(rows, final, next_keys=[(("next", "obs"), "obs")])
+        >>> storage[:]["next", "obs"].tolist()
+        [1, 2, 3, 11, 12]
+        >>> storage[torch.tensor([2, 3])]["next", "obs"].tolist()
+        [3, 11]
+    """
+
+    def __init__(
+        self,
+        rows: TensorDictBase,
+        final: TensorDictBase,
+        *,
+        next_keys: Sequence[tuple[NestedKey, NestedKey]] = (),
+        dtypes: Mapping[NestedKey, torch.dtype] | None = None,
+        episode_key: NestedKey = EPISODE_KEY,
+    ) -> None:
+        super().__init__(storage=rows)
+        episode = torch.as_tensor(rows.get(episode_key)).reshape(-1)
+        last = torch.ones(episode.shape[0], dtype=torch.bool)
+        last[:-1] = episode[1:] != episode[:-1]
+        if final.shape[:1] != torch.Size([int(last.sum())]):
+            raise ValueError(
+                f"final must hold one row per episode: the rows hold {int(last.sum())} episodes, "
+                f"final has batch_size={tuple(final.batch_size)}."
+            )
+        self._final = final
+        self._last = last
+        self._final_row = torch.cumsum(last.long(), 0) - 1
+        self.next_keys = [(_key_tuple(a), _key_tuple(b)) for a, b in next_keys]
+        self.dtypes = {_key_tuple(k): v for k, v in (dtypes or {}).items()}
+
+    def get(self, index) -> TensorDictBase:
+        # a shallow copy: ``td[:]`` is ``td`` itself, and the stored rows must stay as they are
+        data = super().get(index).clone(False)
+        if self.next_keys:
+            rows = torch.arange(len(self))[index]
+            flat = rows.reshape(-1)
+            last = self._last[flat]
+            roots = [key for _, key in self.next_keys]
+            # the successor row inside the episode; the episode's final entry at its end
+            source = self._storage.select(*roots)[torch.where(last, flat, flat + 1)]
+            if bool(last.any()):
+                source[last] = self._final.select(*roots)[self._final_row[flat[last]]]
+            source = source.reshape(rows.shape)
+            for next_key, key in self.next_keys:
+                data.set(next_key, source.get(key))
+        for key, dtype in self.dtypes.items():
+            value = data.get(key, None)
+            if value is not None and value.dtype != dtype:
+                data.set(key, value.to(dtype))
+        return data
+
+
+def _episode_runs(episode: torch.Tensor) -> list[list[int]]:
+    """``[[index, first row, steps], ...]`` of consecutive runs of an episode column."""
+    runs: list[list[int]] = []
+    for row, value in enumerate(episode.reshape(-1).tolist()):
+        if runs and runs[-1][0] == value and runs[-1][1] + runs[-1][2] == row:
+            runs[-1][2] += 1
+        else:
+            runs.append([int(value), row, 1])
+    return runs
+
+
+def _compact(data: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase, dict]:
+    """Split rollout rows ``[N]`` (strings already encoded) into a block's rows, final and layout."""
+    episode = torch.as_tensor(data.get(EPISODE_KEY)).reshape(-1)
+    last = torch.ones(episode.shape[0], dtype=torch.bool)
+    last[:-1] = episode[1:] != episode[:-1]
+    inner = ~last[:-1]  # rows whose successor is the next step of the same episode
+    leaves = {_key_tuple(k) for k in data.keys(include_nested=True, leaves_only=True)}
+    pairs: list[tuple[tuple[str, ...], tuple[str, ...]]] = []
+    for key in sorted(leaves):
+        if key[0] == "next" and len(key) > 1:
+            root = key[1:]
+        elif key[0] == _CODES_KEY and key[1].startswith("next/"):
+            root = (_CODES_KEY, key[1][len("next/"):])
+        else:
+            continue
+        if root not in leaves:
+            continue
+        value, twin = data.get(key), data.get(root)
+        if not (isinstance(value, torch.Tensor) and isinstance(twin, torch.Tensor)):
+            continue
+        if value.shape != twin.shape or value.dtype != twin.dtype:
+            continue
+        # exact equality (NaN never equals itself: such columns are kept whole)
+        if torch.equal(value[:-1][inner], twin[1:][inner]):
+            pairs.append((key, root))
+    # the left-out entries at each episode's last step, under their twin's key
+    ends = data[last]
+    final = TensorDict(batch_size=ends.batch_size)
+    for key, root in pairs:
+        final.set(root, ends.get(key))
+    rows = data.exclude(*[key for key, _ in pairs])
+    dtypes: dict[str, str] = {}
+    final_keys = {_key_tuple(k) for k in final.keys(include_nested=True, leaves_only=True)}
+    for key in sorted(_key_tuple(k) for k in rows.keys(include_nested=True, leaves_only=True)):
+        value = rows.get(key)
+        if (
+            not isinstance(value, torch.Tensor)
+            or value.dtype not in _INT_DTYPES
+            or value.ndim < 2
+            or value[0].numel() < _COMPACT_MIN_VALUES
+        ):
+            continue
+        parts = [value] + ([final.get(key)] if key in final_keys else [])
+        parts = [part for part in parts if part.numel()]
+        if not parts:
+            continue
+        low = min(int(part.min()) for part in parts)
+        high = max(int(part.max()) for part in parts)
+        small = next(
+            d for d in _INT_DTYPES if torch.iinfo(d).min <= low and high <= torch.iinfo(d).max
+        )
+        if small == value.dtype:
+            continue
+        dtypes[_path(key)] = str(value.dtype).removeprefix("torch.")
+        rows.set(key, value.to(small))
+        if key in final_keys:
+            final.set(key, final.get(key).to(small))
+    for key, root in pairs:
+        if _path(root) in dtypes:
+            dtypes[_path(key)] = dtypes[_path(root)]
+    layout = {
+        "next_keys": [[list(key), list(root)] for key, root in pairs],
+        "dtypes": dtypes,
+        "episodes": _episode_runs(episode),
+    }
+    return rows, final, layout
+
+
+def _write_block(path: Path, data: TensorDictBase) -> None:
+    """Write rollout rows ``[N]`` (with ``EPISODE_KEY``) as a block at ``path``."""
+    data, vocabularies = _encode_strings(data)
+    rows, final, layout = _compact(data)
+    path.mkdir(parents=True, exist_ok=True)
+    rows.memmap(prefix=path / _ROWS)
+    final.memmap(prefix=path / _FINAL)
+    layout["strings"] = vocabularies
+    (path / _BLOCK).write_text(json.dumps(layout))
+
+
+class _Block:
+    """A block opened for reading: its :class:`DemoStorage` and layout."""
+
+    def __init__(self, path: Path) -> None:
+        layout = json.loads((path / _BLOCK).read_text())
+        self.layout = layout
+        self.storage = DemoStorage(
+            TensorDict.load_memmap(path / _ROWS),
+            TensorDict.load_memmap(path / _FINAL),
+            next_keys=[(tuple(key), tuple(root)) for key, root in layout["next_keys"]],
+            dtypes={tuple(name.split("/")): getattr(torch, dtype) for name, dtype in layout["dtypes"].items()},
+        )
+        self.decode = DecodeStrings(layout["strings"])
+        self.episodes = {index: (first, steps) for index, first, steps in layout["episodes"]}
+
+    def episode(self, index: int) -> TensorDictBase:
+        first, steps = self.episodes[index]
+        return self.decode(self.storage.get(slice(first, first + steps)))
+
+
 @dataclass
 class EpisodeRecord:
     """One row of the manifest."""
@@ -154,8 +401,29 @@ def _episode_dir(root: Path, index: int) -> Path:
     return root / _EPISODES / f"ep_{index:06d}"
 
 
+def _has_data(path: Path) -> bool:
+    """Whether an episode directory still holds the episode's steps (not yet consolidated)."""
+    return (path / _BLOCK).is_file() or (path / _LEGACY_EPISODE_META).is_file()
+
+
+def _drop_data(path: Path) -> None:
+    """Remove an episode's steps, keeping its record."""
+    for child in path.iterdir():
+        if child.name == _RECORD:
+            continue
+        if child.is_dir():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+
+
 class DemoWriter:
     """Writes episodes under ``root`` and knows which ones are already there.
+
+    :meth:`write_episode` stores one episode atomically (as its own block);
+    :meth:`consolidate` moves every stored episode into ``root/storage``, the
+    one copy :func:`load_demos` reads, and leaves only the episode records
+    under ``episodes/``.
 
     Args:
         root: the demo directory (created if missing).
@@ -167,6 +435,21 @@ class DemoWriter:
     Raises:
         ValueError: when ``root`` holds demos of another env or base seed
             (resuming them would mix two datasets).
+
+    Examples:
+        >>> import tempfile
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> env = PointTabletopEnv(image_size=16)
+        >>> _ = env.set_seed(0)
+        >>> root = tempfile.mkdtemp()
+        >>> writer = DemoWriter(root, env_name="testing:point", seed=0)
+        >>> writer.write_episode(0, env.rollout(3)).steps
+        3
+        >>> writer.consolidate()
+        3
+        >>> load_episode(root, 0)["next", "observation", "image"].shape
+        torch.Size([3, 3, 16, 16])
+        >>> env.close()
     """
 
     def __init__(self, root: str | Path, *, env_name: str, seed: int) -> None:
@@ -186,6 +469,15 @@ class DemoWriter:
         # Leftovers of an episode interrupted while being written.
         for partial in (self.root / _EPISODES).glob("*.partial"):
             shutil.rmtree(partial)
+        # Leftovers of an interrupted consolidation (see consolidate()).
+        storage, old, new = (self.root / name for name in (_STORAGE, _STORAGE + ".old", _STORAGE + ".new"))
+        if old.exists():
+            if storage.exists():
+                shutil.rmtree(old)
+            else:
+                old.rename(storage)
+        if new.exists():
+            shutil.rmtree(new)
         self._write_manifest()
 
     def episode_seed(self, index: int) -> int:
@@ -196,11 +488,15 @@ class DemoWriter:
         return sorted(
             int(path.name[3:])
             for path in (self.root / _EPISODES).glob("ep_*")
-            if path.is_dir() and not path.name.endswith(".partial")
+            if path.is_dir() and not path.name.endswith(".partial") and (path / _RECORD).is_file()
         )
 
     def write_episode(self, index: int, trajectory: TensorDictBase) -> EpisodeRecord:
-        """Store one episode (a rollout TensorDict ``[T]``) atomically."""
+        """Store one episode (a rollout TensorDict ``[T]``) atomically.
+
+        Raises:
+            ValueError: when ``trajectory`` has not exactly one batch dim.
+        """
         if trajectory.ndim != 1:
             raise ValueError(
                 f"trajectory must have one batch dim [T], got batch_size={tuple(trajectory.batch_size)}."
@@ -212,17 +508,19 @@ class DemoWriter:
         partial = final.with_name(final.name + ".partial")
         if partial.exists():
             shutil.rmtree(partial)
-        trajectory.memmap(prefix=partial)
+        _write_block(partial, trajectory)
         success = bool(trajectory.get(("next", schema.SUCCESS_KEY)).any())
         record = EpisodeRecord(index=int(index), seed=self.episode_seed(index), steps=steps, success=success)
-        (partial / "episode.json").write_text(json.dumps(asdict(record)))
+        (partial / _RECORD).write_text(json.dumps(asdict(record)))
+        if final.exists():  # an episode written again replaces the old one
+            shutil.rmtree(final)
         partial.rename(final)
         self._write_manifest()
         return record
 
     def records(self) -> list[EpisodeRecord]:
         return [
-            EpisodeRecord(**json.loads((_episode_dir(self.root, i) / "episode.json").read_text()))
+            EpisodeRecord(**json.loads((_episode_dir(self.root, i) / _RECORD).read_text()))
             for i in self.completed()
         ]
 
@@ -245,28 +543,42 @@ class DemoWriter:
         tmp.replace(path)
 
     def consolidate(self) -> int:
-        """Rebuild ``storage/`` from every complete episode; returns its length."""
-        from torchrl.data import LazyMemmapStorage
+        """Move every complete episode into ``storage/``; returns its length (steps).
 
+        The new storage is written beside the old one and swapped in, then the
+        episodes' own copies are removed: an interrupted consolidation leaves
+        every episode readable, and running it again finishes it.
+
+        Raises:
+            ValueError: when ``root`` holds no complete episode.
+        """
         indices = self.completed()
         if not indices:
             raise ValueError(f"{self.root} holds no complete episode to consolidate.")
+        storage = self.root / _STORAGE
+        pending = [i for i in indices if _has_data(_episode_dir(self.root, i))]
+        if not pending and _stored_episodes(storage) == indices:
+            self._write_manifest(storage_episodes=indices)
+            return sum(r.steps for r in self.records())
         data = torch.cat([load_episode(self.root, i).to_tensordict() for i in indices], dim=0)
-        data, vocabularies = _encode_strings(data)
-        (self.root / _STRINGS).write_text(json.dumps(vocabularies))
-        storage_dir = self.root / _STORAGE
-        if storage_dir.exists():
-            shutil.rmtree(storage_dir)
-        scratch = self.root / (_STORAGE + ".scratch")
-        if scratch.exists():
-            shutil.rmtree(scratch)
-        storage = LazyMemmapStorage(data.shape[0], scratch_dir=scratch)
-        storage.set(torch.arange(data.shape[0]), data)
-        storage.dumps(storage_dir)
-        del storage
-        shutil.rmtree(scratch, ignore_errors=True)
+        new, old = self.root / (_STORAGE + ".new"), self.root / (_STORAGE + ".old")
+        if new.exists():
+            shutil.rmtree(new)
+        _write_block(new, data)
+        if storage.exists():
+            storage.rename(old)
+        new.rename(storage)
         self._write_manifest(storage_episodes=indices)
+        shutil.rmtree(old, ignore_errors=True)
+        for index in pending:
+            _drop_data(_episode_dir(self.root, index))
         return data.shape[0]
+
+
+def _stored_episodes(storage: Path) -> list[int] | None:
+    if not (storage / _BLOCK).is_file():
+        return None
+    return [index for index, _, _ in json.loads((storage / _BLOCK).read_text())["episodes"]]
 
 
 def read_manifest(root: str | Path) -> dict:
@@ -283,21 +595,56 @@ def read_manifest(root: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
-def load_episode(root: str | Path, index: int) -> TensorDict:
-    """One stored episode as a (memory-mapped) TensorDict ``[T]``.
+class _EpisodeReader:
+    """Reads episodes of one demo directory, opening its storage once."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self._storage: _Block | None = None
+
+    def __call__(self, index: int) -> TensorDictBase:
+        path = _episode_dir(self.root, index)
+        if (path / _BLOCK).is_file():
+            return _Block(path).episode(int(index))
+        if (path / _LEGACY_EPISODE_META).is_file():
+            return TensorDict.load_memmap(path)
+        storage = self.root / _STORAGE
+        if (storage / _BLOCK).is_file():
+            if self._storage is None:
+                self._storage = _Block(storage)
+            if int(index) in self._storage.episodes:
+                return self._storage.episode(int(index))
+        raise FileNotFoundError(
+            f"episode {index} is not stored under {self.root} (neither {path} nor "
+            f"{storage} holds it)."
+        )
+
+
+def load_episode(root: str | Path, index: int) -> TensorDictBase:
+    """One stored episode as a TensorDict ``[T]``, with every key it was written
+    with: its ``("next", ...)`` observations, string columns as strings,
+    integer columns in their dtype, plus ``"episode"`` (the index, per step).
 
     Raises:
         FileNotFoundError: when the episode is not on disk.
+
+    Examples:
+        >>> ep = load_episode("demos/robosuite-Lift", 0)  # doctest: +SKIP
+        >>> ep["next", "observation", "image"].shape  # doctest: +SKIP
+        torch.Size([57, 3, 96, 96])
     """
-    path = _episode_dir(Path(root), index)
-    if not path.is_dir():
-        raise FileNotFoundError(f"episode {index} is not stored under {root} ({path} is missing).")
-    return TensorDict.load_memmap(path)
+    return _EpisodeReader(root)(index)
 
 
-def iter_episodes(root: str | Path) -> Iterator[TensorDict]:
+def iter_episodes(root: str | Path) -> Iterator[TensorDictBase]:
+    """Every episode of the manifest, in order, as :func:`load_episode` returns it.
+
+    Raises:
+        FileNotFoundError: when ``root`` is not a demo directory.
+    """
+    reader = _EpisodeReader(root)
     for record in read_manifest(root)["episodes"]:
-        yield load_episode(root, record["index"])
+        yield reader(record["index"])
 
 
 def load_demos(
@@ -315,14 +662,16 @@ def load_demos(
     Keyword Args:
         batch_size (int, optional): the buffer's default sample size.
         slice_len (int, optional): when given, sample contiguous sub-trajectories
-            of this length with :class:`~torchrl.data.SliceSampler` (keyed by
-            ``"episode"``, never crossing episodes).
+            of this length with :class:`~torchrl.data.SliceSampler` (by the
+            ``"episode"`` column, never crossing episodes).
         sampler_factory (callable, optional): build another sampler instead.
 
     Returns:
-        The replay buffer over ``root/storage`` (memory-mapped: nothing is
-        copied into RAM until sampled), whose :class:`DecodeStrings`
-        transform restores the string columns on every read.
+        The replay buffer over ``root/storage``, a :class:`DemoStorage`
+        (memory-mapped: nothing is copied into RAM until read), whose
+        :class:`DecodeStrings` transform restores the string columns on every
+        read. Every read holds the keys the episodes were written with,
+        ``("next", ...)`` observations included.
 
     Raises:
         FileNotFoundError: when ``root`` is not a demo directory.
@@ -345,15 +694,23 @@ def load_demos(
             f"{root}/storage is missing or does not hold the {len(episodes)} episodes on disk "
             "(interrupted collection?). Rerun the same `talker-rl collect` command to finish it."
         )
-    length = sum(r["steps"] for r in manifest["episodes"])
-    storage = LazyMemmapStorage(length)
-    storage.loads(root / _STORAGE)
+    if (root / _STORAGE / _BLOCK).is_file():
+        block = _Block(root / _STORAGE)
+        storage, vocabularies = block.storage, block.layout["strings"]
+    else:  # a directory written before the block layout
+        storage = LazyMemmapStorage(sum(r["steps"] for r in manifest["episodes"]))
+        storage.loads(root / _STORAGE)
+        strings = root / _LEGACY_STRINGS
+        vocabularies = json.loads(strings.read_text()) if strings.exists() else {}
     sampler = None
     if sampler_factory is not None:
         sampler = sampler_factory()
     elif slice_len is not None:
-        sampler = SliceSampler(slice_len=int(slice_len), traj_key=EPISODE_KEY, strict_length=False)
-    vocabularies = json.loads((root / _STRINGS).read_text()) if (root / _STRINGS).exists() else {}
+        # the episode column, given once: the sampler need not read the whole storage
+        trajectories = torch.as_tensor(storage._storage.get(EPISODE_KEY)[: len(storage)]).reshape(-1).clone()
+        sampler = SliceSampler(
+            slice_len=int(slice_len), trajectories=trajectories, cache_values=True, strict_length=False
+        )
     kwargs = {"storage": storage, "batch_size": batch_size, "transform": DecodeStrings(vocabularies)}
     if sampler is not None:
         kwargs["sampler"] = sampler

@@ -9,6 +9,7 @@ import importlib
 
 from talker_rl.envs._base import MujocoTaskEnv
 from talker_rl.envs._camera import (
+    RENDER_PRESETS,
     MujocoCamera,
     camera_extrinsics,
     camera_intrinsics,
@@ -19,6 +20,7 @@ from talker_rl.envs._registry import available_envs, make_env
 __all__ = [
     "MujocoTaskEnv",
     "MujocoCamera",
+    "RENDER_PRESETS",
     "camera_extrinsics",
     "camera_intrinsics",
     "project_points",

@@ -17,7 +17,7 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from talker_rl import schema
-from talker_rl.envs._camera import MujocoCamera
+from talker_rl.envs._camera import MujocoCamera, RenderPreset, check_render_preset
 
 __all__ = ["MujocoTaskEnv"]
 
@@ -56,6 +56,13 @@ class MujocoTaskEnv(EnvBase):
         object_names               str     [K]         NonTensorStack
         success                    bool    [1]
 
+    Only the image keys asked for exist, in the specs and in the data:
+    ``render=False`` drops all three, ``depth=False`` / ``segmentation=False``
+    drop one. Segmentation is privileged (the oracle detector and demo stores
+    read it) and costs an extra render pass; turn it off where nothing reads
+    it. RGB and depth come from one render pass at the default ``"fast"``
+    preset (see :data:`~talker_rl.envs.RENDER_PRESETS`).
+
     The reward is the sparse success (1.0 on success steps, else 0.0). An
     episode terminates on success when ``terminate_on_success`` is set and is
     truncated after ``max_episode_steps`` steps.
@@ -70,13 +77,17 @@ class MujocoTaskEnv(EnvBase):
             keys (camera matrices stay) and makes no GL context. Default True.
         depth (bool): also render metric depth. Default True.
         segmentation (bool): also render instance segmentation. Default True.
+        render_preset (str): ``"fast"`` (no multisampling, reflections or
+            skybox) or ``"quality"`` (MuJoCo's defaults); the camera geometry
+            is the same at both. Default ``"fast"``.
         shadows (bool): render shadows (about 10x slower on a CPU). Default False.
         max_episode_steps (int): truncation horizon. Default 200.
         terminate_on_success (bool): end the episode on success. Default True.
         device: the TensorDict device. Default CPU.
 
     Raises:
-        ValueError: for an image smaller than 8 x 8 pixels or ``max_episode_steps < 1``;
+        ValueError: for an image smaller than 8 x 8 pixels, ``max_episode_steps < 1``
+            or an unknown ``render_preset``;
             from :meth:`step`, for an action of the wrong shape or with NaN / inf
             (the simulation is left untouched).
         TypeError: for an ``image_size`` that is neither an int nor a pair.
@@ -109,6 +120,7 @@ class MujocoTaskEnv(EnvBase):
         render: bool = True,
         depth: bool = True,
         segmentation: bool = True,
+        render_preset: RenderPreset = "fast",
         shadows: bool = False,
         max_episode_steps: int = 200,
         terminate_on_success: bool = True,
@@ -121,6 +133,7 @@ class MujocoTaskEnv(EnvBase):
         self.render_rgb = bool(render)
         self.render_depth = bool(render) and bool(depth)
         self.render_segmentation = bool(render) and bool(segmentation)
+        self.render_preset = check_render_preset(render_preset)
         self.shadows = bool(shadows)
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
@@ -284,6 +297,7 @@ class MujocoTaskEnv(EnvBase):
                 self.camera_name,
                 height,
                 width,
+                preset=self.render_preset,
                 shadows=self.shadows,
                 geom_instance=self._geom_instance(),
                 geom_groups=self.visible_geom_groups,

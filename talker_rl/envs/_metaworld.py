@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from talker_rl.envs._base import MujocoTaskEnv
+from talker_rl.envs._camera import RenderPreset
 
 __all__ = [
     "METAWORLD_TASKS",
@@ -293,7 +294,10 @@ class MetaWorldEnv(MujocoTaskEnv):
         image_size (int | tuple[int, int]): image side or ``(height, width)``.
         render (bool): render images; False gives state-only observations (no
             image keys, no renderer; camera K/E are still reported).
-        depth, segmentation (bool): also render metric depth / instance ids.
+        depth, segmentation (bool): also render metric depth / instance ids
+            (segmentation is an extra render pass).
+        render_preset (str): ``"fast"`` or ``"quality"``, see
+            :data:`~talker_rl.envs.RENDER_PRESETS`. Default ``"fast"``.
         shadows (bool): render shadows (slow on CPU rasterisers).
         max_episode_steps (int): truncation horizon. Default 500 (metaworld's).
         terminate_on_success (bool): end the episode on success.
@@ -301,7 +305,7 @@ class MetaWorldEnv(MujocoTaskEnv):
 
     Raises:
         ValueError: for an unknown ``task`` or ``camera`` (the message lists
-            the available names).
+            the available names) or ``render_preset``.
 
     Examples:
         >>> from talker_rl.envs import MetaWorldEnv
@@ -326,6 +330,7 @@ class MetaWorldEnv(MujocoTaskEnv):
         render: bool = True,
         depth: bool = True,
         segmentation: bool = True,
+        render_preset: RenderPreset = "fast",
         shadows: bool = False,
         max_episode_steps: int = 500,
         terminate_on_success: bool = True,
@@ -340,6 +345,7 @@ class MetaWorldEnv(MujocoTaskEnv):
             render=render,
             depth=depth,
             segmentation=segmentation,
+            render_preset=render_preset,
             shadows=shadows,
             max_episode_steps=max_episode_steps,
             terminate_on_success=terminate_on_success,

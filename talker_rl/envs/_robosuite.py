@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from talker_rl.envs._base import MujocoTaskEnv
+from talker_rl.envs._camera import RenderPreset
 
 __all__ = ["ROBOSUITE_TASKS", "ROBOSUITE_ROBOTS", "RobosuiteEnv"]
 
@@ -142,7 +143,10 @@ class RobosuiteEnv(MujocoTaskEnv):
         render (bool): render images. With ``False`` no image key is written
             and no renderer is created (fast expert rollouts). Default True.
         depth (bool): write metric depth. Default True.
-        segmentation (bool): write instance segmentation. Default True.
+        segmentation (bool): write instance segmentation (an extra render
+            pass; the oracle detector reads it). Default True.
+        render_preset (str): ``"fast"`` or ``"quality"``, see
+            :data:`~talker_rl.envs.RENDER_PRESETS`. Default ``"fast"``.
         shadows (bool): render shadows (slow on a CPU rasteriser). Default False.
         max_episode_steps (int | None): truncation horizon; ``None`` picks the
             task's default (Lift 200, Stack 300, PickPlace 400).
@@ -151,8 +155,8 @@ class RobosuiteEnv(MujocoTaskEnv):
         device (torch.device | str | None): device of the output tensors.
 
     Raises:
-        ValueError: for an unknown ``task``, ``robot`` or ``camera`` (the
-            message lists the available ones).
+        ValueError: for an unknown ``task``, ``robot``, ``camera`` (the
+            message lists the available ones) or ``render_preset``.
         ModuleNotFoundError: when robosuite is not installed.
 
     Examples:
@@ -182,6 +186,7 @@ class RobosuiteEnv(MujocoTaskEnv):
         render: bool = True,
         depth: bool = True,
         segmentation: bool = True,
+        render_preset: RenderPreset = "fast",
         shadows: bool = False,
         max_episode_steps: int | None = None,
         control_freq: int = 20,
@@ -199,6 +204,7 @@ class RobosuiteEnv(MujocoTaskEnv):
             render=render,
             depth=depth,
             segmentation=segmentation,
+            render_preset=render_preset,
             shadows=shadows,
             max_episode_steps=max_episode_steps,
             terminate_on_success=terminate_on_success,

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from talker_rl.envs._base import MujocoTaskEnv
+from talker_rl.envs._camera import RenderPreset
 from talker_rl.envs._mjcf_gripper import (
     GRIPPER_OPEN_WIDTH,
     GripperNames,
@@ -270,7 +271,7 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             camera; default: 0.45 m above the table, 0.13 m behind the
             workspace, looking at the workspace centre.
         control_freq (float): env steps per second.
-        image_size, render, depth, segmentation, shadows, max_episode_steps,
+        image_size, render, depth, segmentation, render_preset, shadows, max_episode_steps,
         terminate_on_success, device: see :class:`~talker_rl.envs.MujocoTaskEnv`.
 
     Raises:
@@ -319,6 +320,7 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         render: bool = True,
         depth: bool = True,
         segmentation: bool = True,
+        render_preset: RenderPreset = "fast",
         shadows: bool = False,
         max_episode_steps: int = 250,
         terminate_on_success: bool = True,
@@ -329,6 +331,7 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             render=render,
             depth=depth,
             segmentation=segmentation,
+            render_preset=render_preset,
             shadows=shadows,
             max_episode_steps=max_episode_steps,
             terminate_on_success=terminate_on_success,

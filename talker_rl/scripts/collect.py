@@ -7,9 +7,19 @@ into a TorchRL replay-buffer storage that :func:`talker_rl.data.load_demos`
 loads in one call. Started again on the same ``--out``, it plays only the
 episodes that are missing.
 
+The env renders RGB, metric depth and instance segmentation by default: the
+stored demos feed the simulator-oracle evidence pipeline (the oracle detector
+reads the segmentation, the depth oracle the depth). ``--no-segmentation`` /
+``--no-depth`` store demos for model backends only: smaller on disk, and
+``--no-segmentation`` saves a render pass per step (depth comes with the RGB
+pass at the ``fast`` preset).
+
 Metrics (logged per episode through a TorchRL logger, step = episode index):
     ``success``: 1.0 when the episode reached the task's success condition.
     ``steps``: env steps played (up to the env's ``max_episode_steps``).
+
+The returned summary also gives ``bytes`` (the demo directory on disk, logs
+excluded) and ``bytes_per_step``.
 """
 from __future__ import annotations
 
@@ -40,6 +50,12 @@ class CollectConfig:
     """base seed: episode i is played with seed + i"""
     image_size: int = 96
     """height and width of the evidence camera images"""
+    depth: bool = True
+    """store metric depth (the simulator depth oracle reads it)"""
+    segmentation: bool = True
+    """store instance segmentation (the oracle detector reads it; one render pass per step)"""
+    render_preset: Literal["fast", "quality"] = "fast"
+    """render preset: fast (no multisampling, reflections or skybox) or quality (MuJoCo's defaults)"""
     max_steps: int = 0
     """episode step limit (0: the env's default)"""
     videos: int = 1
@@ -76,7 +92,9 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     """Play and store the missing episodes of ``config.out``; return a summary.
 
     Returns:
-        ``{"out", "episodes", "new_episodes", "success_rate", "steps", "videos", "seconds"}``.
+        ``{"out", "episodes", "new_episodes", "success_rate", "steps", "videos",
+        "seconds", "bytes", "bytes_per_step"}``; ``bytes`` counts every file
+        under ``out`` except the logs (videos included).
     """
     from tqdm.auto import tqdm
 
@@ -88,7 +106,12 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
 
     out = Path(config.out)
     writer = DemoWriter(out, env_name=config.env, seed=config.seed)
-    env_kwargs = {"image_size": config.image_size}
+    env_kwargs = {
+        "image_size": config.image_size,
+        "depth": config.depth,
+        "segmentation": config.segmentation,
+        "render_preset": config.render_preset,
+    }
     if config.max_steps:
         env_kwargs["max_episode_steps"] = config.max_steps
     env = make_env(config.env, **env_kwargs)
@@ -126,14 +149,22 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
         env.close()
     writer.consolidate()
     records = [r for r in writer.records() if r.index < config.episodes]
+    steps = sum(r.steps for r in records)
+    size = sum(
+        path.stat().st_size
+        for path in out.rglob("*")
+        if path.is_file() and "logs" not in path.relative_to(out).parts
+    )
     return {
         "out": str(out),
         "episodes": len(records),
         "new_episodes": len(todo),
         "success_rate": sum(r.success for r in records) / max(len(records), 1),
-        "steps": sum(r.steps for r in records),
+        "steps": steps,
         "videos": videos,
         "seconds": time.perf_counter() - start,
+        "bytes": size,
+        "bytes_per_step": size / max(steps, 1),
     }
 
 

@@ -1,5 +1,6 @@
 """Demo collection: resume without duplicates or losses, one-call loading, CLI."""
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -139,3 +140,158 @@ def test_per_step_strings_survive_the_storage(tmp_path):
     assert set(data[schema.INSTRUCTION_KEY]) == {"pick up the red cube"}
     assert set(rb.sample()[schema.CAPTION_KEY]) <= set(captions)
     env.close()
+
+
+# -- storage layout: every value once, every read the values written -------------------------------------------
+
+
+def _rollouts(steps=(5, 3, 4)):
+    """Rollouts of the point env with depth, segmentation and per-step captions; the last one is cut
+    before its end (no done), so episode boundaries come from the episode index, not from done."""
+    from tensordict import NonTensorStack
+
+    from talker_rl.testing import PointTabletopEnv
+
+    env = PointTabletopEnv(image_size=16)
+    env.set_seed(0)
+    rollouts = []
+    for i, n in enumerate(steps):
+        rollout = env.rollout(n, break_when_any_done=False)
+        rollout.set(schema.CAPTION_KEY, NonTensorStack(*[f"<spatial>{i}.{t}</spatial>" if t % 2 else "" for t in range(n)]))
+        rollouts.append(rollout)
+    env.close()
+    return rollouts
+
+
+def _assert_same(written, loaded):
+    """Every entry of ``written`` is in ``loaded`` with the same value and dtype (strings as strings)."""
+    from tensordict.utils import is_non_tensor
+
+    keys = [k for k in written.keys(include_nested=True, leaves_only=True)]
+    assert keys, "nothing to compare"
+    for key in keys:
+        value, other = written.get(key), loaded.get(key)
+        if is_non_tensor(value):
+            assert other.tolist() == value.tolist(), key
+        else:
+            assert other.dtype == value.dtype, key
+            torch.testing.assert_close(torch.as_tensor(other), value, rtol=0, atol=0, msg=str(key))
+
+
+def test_round_trip_values_written_are_values_loaded(tmp_path):
+    rollouts = _rollouts()
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    for i, rollout in enumerate(rollouts):
+        writer.write_episode(i, rollout)
+        _assert_same(rollout, load_episode(tmp_path, i))  # read back before consolidation
+    assert writer.consolidate() == 12
+    # the episodes' own copies are gone: only their records remain beside the one storage
+    assert sorted(p.name for p in (tmp_path / "episodes" / "ep_000000").iterdir()) == ["episode.json"]
+    from talker_rl.data import iter_episodes
+
+    for i, (rollout, episode) in enumerate(zip(rollouts, iter_episodes(tmp_path))):
+        _assert_same(rollout, episode)
+        _assert_same(rollout, load_episode(tmp_path, i))
+        assert episode["episode"].tolist() == [i] * rollout.shape[0]
+    everything = torch.cat([r.clone().set("episode", torch.full((r.shape[0],), i)) for i, r in enumerate(rollouts)])
+    rb = load_demos(tmp_path, batch_size=6)
+    _assert_same(everything, rb[:])
+    _assert_same(everything[torch.tensor([4, 5, 11, 0])], rb[torch.tensor([4, 5, 11, 0])])
+    _assert_same(everything[7], rb[7])
+    sample = rb.sample()
+    _assert_same(everything[sample["index"]], sample)
+    # ("next", obs) at an episode's last step is its own final observation, not the next episode's first
+    torch.testing.assert_close(rb[4]["next", "observation", "state"], rollouts[0]["next", "observation", "state"][-1])
+    assert not torch.equal(rb[4]["next", "observation", "state"], rb[5]["observation", "state"])
+
+
+def test_storage_keeps_each_value_once(tmp_path):
+    from tensordict import TensorDict
+
+    rollouts = _rollouts()
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    for i, rollout in enumerate(rollouts):
+        writer.write_episode(i, rollout)
+    writer.consolidate()
+    block = json.loads((tmp_path / "storage" / "block.json").read_text())
+    rows = TensorDict.load_memmap(tmp_path / "storage" / "rows")
+    final = TensorDict.load_memmap(tmp_path / "storage" / "final")
+    rebuilt = {tuple(key) for key, _ in block["next_keys"]}
+    for key in (schema.IMAGE_KEY, schema.DEPTH_KEY, schema.SEGMENTATION_KEY, schema.STATE_KEY):
+        assert ("next", *key) in rebuilt
+        assert ("next", *key) not in rows.keys(include_nested=True)
+    # reward and done are not observations of the following step: stored as they are
+    assert ("next", "reward") in rows.keys(include_nested=True) and ("next", "reward") not in rebuilt
+    assert final.shape == (3,)
+    # segmentation (-1 background, small body ids) in int8, restored to the contract's int64
+    assert rows.get(schema.SEGMENTATION_KEY).dtype == torch.int8
+    assert block["dtypes"]["observation/segmentation"] == "int64"
+    assert load_demos(tmp_path)[:].get(schema.SEGMENTATION_KEY).dtype == torch.int64
+    # scalars such as the episode index are left alone
+    assert rows.get("episode").dtype == torch.int64
+
+
+def test_entries_that_are_not_the_next_row_stay_whole(tmp_path):
+    (rollout,) = _rollouts(steps=(4,))
+    # a transform that edits ("next", state) makes it differ from the following row's state
+    rollout["next", "observation", "state"][1] += 1.0
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    writer.write_episode(0, rollout)
+    writer.consolidate()
+    block = json.loads((tmp_path / "storage" / "block.json").read_text())
+    assert ["next", "observation", "state"] not in [key for key, _ in block["next_keys"]]
+    _assert_same(rollout, load_episode(tmp_path, 0))
+
+
+def test_interrupted_consolidation_is_finished_by_the_next_run(tmp_path, monkeypatch):
+    rollouts = _rollouts()
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    writer.write_episode(0, rollouts[0])
+    writer.consolidate()
+    writer.write_episode(1, rollouts[1])
+    # a kill between moving the old storage aside and moving the new one in
+    import talker_rl.data._demos as demos
+
+    original = Path.rename
+
+    def crash(self, target):
+        if self.name == "storage.new":
+            raise KeyboardInterrupt
+        return original(self, target)
+
+    monkeypatch.setattr(demos.Path, "rename", crash)
+    with pytest.raises(KeyboardInterrupt):
+        writer.consolidate()
+    monkeypatch.setattr(demos.Path, "rename", original)
+    assert not (tmp_path / "storage").exists() and (tmp_path / "storage.old").exists()
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)  # restores the old storage
+    _assert_same(rollouts[0], load_episode(tmp_path, 0))
+    assert writer.consolidate() == 8
+    for i in (0, 1):
+        _assert_same(rollouts[i], load_episode(tmp_path, i))
+    assert not (tmp_path / "storage.old").exists() and not (tmp_path / "storage.new").exists()
+
+
+def test_demo_storage_errors(tmp_path):
+    from tensordict import TensorDict
+
+    from talker_rl.data import DemoStorage
+
+    rows = TensorDict({"obs": torch.arange(4), "episode": torch.tensor([0, 0, 1, 1])}, batch_size=[4])
+    with pytest.raises(ValueError, match=r"final must hold one row per episode: the rows hold 2 episodes, "
+                                         r"final has batch_size=\(3,\)"):
+        DemoStorage(rows, TensorDict({"obs": torch.arange(3)}, batch_size=[3]))
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    with pytest.raises(ValueError, match=r"trajectory must have one batch dim \[T\], got batch_size=\(2, 3\)"):
+        writer.write_episode(0, TensorDict({"a": torch.zeros(2, 3)}, batch_size=[2, 3]))
+    with pytest.raises(ValueError, match="holds no complete episode to consolidate"):
+        writer.consolidate()
+    with pytest.raises(FileNotFoundError, match="episode 7 is not stored under"):
+        load_episode(tmp_path, 7)
+
+
+def test_collect_reports_bytes_per_step(tmp_path):
+    summary = collect(_config(tmp_path, 2, videos=0), progress=False)
+    on_disk = sum(p.stat().st_size for p in tmp_path.rglob("*") if p.is_file() and "logs" not in p.parts)
+    assert summary["bytes"] == on_disk
+    assert summary["bytes_per_step"] == pytest.approx(on_disk / summary["steps"])

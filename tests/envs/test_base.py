@@ -114,6 +114,27 @@ def test_render_false_has_no_image_keys():
     env.close()
 
 
+@pytest.mark.parametrize("depth, segmentation", [(True, False), (False, True), (False, False)])
+def test_image_keys_follow_the_constructor(depth, segmentation):
+    """Only the images asked for are rendered, written and declared in the specs."""
+    env = PointTabletopEnv(image_size=16, depth=depth, segmentation=segmentation)
+    td = env.reset()
+    for key, wanted in ((schema.DEPTH_KEY, depth), (schema.SEGMENTATION_KEY, segmentation)):
+        assert (key in td.keys(True)) == wanted
+        assert (key in env.observation_spec.keys(True)) == wanted
+    assert td.get(schema.IMAGE_KEY).shape == (3, 16, 16)
+    check_env_specs(env)
+    env.close()
+
+
+@pytest.mark.parametrize("preset", ["fast", "quality"])
+def test_render_preset_reaches_the_camera(preset):
+    env = PointTabletopEnv(image_size=16, render_preset=preset)
+    assert env.render_preset == preset and env.camera.preset == preset
+    check_env_specs(env)
+    env.close()
+
+
 def test_seeding_reproducible():
     a, b, c = (PointTabletopEnv(image_size=16, render=False) for _ in range(3))
     a.set_seed(7), b.set_seed(7), c.set_seed(8)
@@ -148,6 +169,7 @@ def test_bad_action_raises_and_leaves_sim_untouched(env, action, match):
         ({"image_size": 4}, ValueError, "image_size must be at least 8 x 8"),
         ({"image_size": "big"}, TypeError, "image_size must be an int or a"),
         ({"max_episode_steps": 0}, ValueError, "max_episode_steps must be >= 1"),
+        ({"render_preset": "best"}, ValueError, r"render_preset must be one of \['fast', 'quality'\], got 'best'"),
     ],
 )
 def test_bad_constructor_arguments(kwargs, error, match):

@@ -178,13 +178,15 @@ _GEOMETRY_TASKS = (
 _RESETS_PER_TASK = 20  # 80 seeded resets in all: ~17 s on an idle 2-core machine
 
 
-def test_projection_matches_segmentation_and_colour():
+@pytest.mark.parametrize("preset", ["fast", "quality"])
+def test_projection_matches_segmentation_and_colour(preset):
     offsets, eef_distances, checked = [], [], 0
+    resets = _RESETS_PER_TASK if preset == "fast" else _RESETS_PER_TASK // 4
     for task in _GEOMETRY_TASKS:
-        env = _make(task, size=96)
+        env = _make(task, size=96, render_preset=preset)
         try:
             env.set_seed(123)
-            for _ in range(_RESETS_PER_TASK):
+            for _ in range(resets):
                 td = env.reset()
                 K = td[schema.INTRINSICS_KEY].double().numpy()
                 E = td[schema.EXTRINSICS_KEY].double().numpy()
@@ -217,9 +219,17 @@ def test_projection_matches_segmentation_and_colour():
                 checked += 1
         finally:
             env.close()
-    assert checked >= 0.8 * len(_GEOMETRY_TASKS) * _RESETS_PER_TASK
+    assert checked >= 0.8 * len(_GEOMETRY_TASKS) * resets
     assert np.median(offsets) < 2.0, offsets
     assert np.max(eef_distances) <= 3.0, eef_distances
+
+
+def test_presets_picture_the_same_scene(env):
+    from _presets import assert_presets_agree
+
+    env.set_seed(4)
+    env.reset()
+    assert_presets_agree(env)
 
 
 def test_segmentation_ids_cover_the_object_subtree():

@@ -205,6 +205,31 @@ def test_geometry_lift(lift):
     _check_geometry(lift, resets=50, seed=11, colours={0: 0})
 
 
+def test_geometry_lift_quality_preset():
+    """The geometry holds at the quality preset too (the presets change shading only)."""
+    env = RobosuiteEnv("Lift", image_size=SIZE, render_preset="quality")
+    try:
+        assert env.camera.preset == "quality"
+        _check_geometry(env, resets=12, seed=11, colours={0: 0})
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["Lift", "PickPlaceCan"])
+def test_presets_picture_the_same_scene(task):
+    from _presets import assert_presets_agree
+
+    env = RobosuiteEnv(task, image_size=SIZE, render=False)
+    try:
+        env.set_seed(3)
+        env.reset()
+        for _ in range(5):  # the arm moves into the scene
+            env.step(env.full_action_spec.zero().set("action", torch.tensor([0.0, 0.0, -0.5, 0.0, 0.0, 0.0, 1.0])))
+        assert_presets_agree(env)
+    finally:
+        env.close()
+
+
 def test_geometry_stack():
     env = RobosuiteEnv("Stack", image_size=SIZE)
     try:
@@ -215,8 +240,9 @@ def test_geometry_stack():
         env.close()
 
 
-def test_geometry_pick_place_can():
-    env = RobosuiteEnv("PickPlaceCan", image_size=SIZE)
+@pytest.mark.parametrize("preset", ["fast", "quality"])
+def test_geometry_pick_place_can(preset):
+    env = RobosuiteEnv("PickPlaceCan", image_size=SIZE, render_preset=preset)
     try:
         assert env.instruction == "place the can in the bottom right bin"
         assert env.object_names == ["can", "bottom right bin"]

@@ -224,10 +224,20 @@ def test_joint_targets_are_tracked(env):
 
 
 # -- geometry -------------------------------------------------------------------------
-def test_projection_matches_segmentation_and_colours(env):
-    """50 seeded resets at 64 px: object centres, colours, and the grippers' masks."""
+@pytest.fixture(scope="module")
+def quality_env():
+    env = make_g1(render_preset="quality")
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("preset", ["fast", "quality"])
+def test_projection_matches_segmentation_and_colours(preset, request):
+    """Seeded resets at 64 px (50 fast, 15 quality): object centres, colours, and the grippers' masks."""
+    env = request.getfixturevalue("env" if preset == "fast" else "quality_env")
+    assert env.camera.preset == preset
     offsets, eef_gaps = [], []
-    for seed in range(50):
+    for seed in range(50 if preset == "fast" else 15):
         env.set_seed(seed)
         td = env.reset()
         K = td[schema.INTRINSICS_KEY].double().numpy()
@@ -441,3 +451,11 @@ def test_expert_rejects_envs_without_grippers(tiny_mjcf):
             G1TabletopExpert(env)
     finally:
         env.close()
+
+
+def test_presets_picture_the_same_scene(env):
+    from _presets import assert_presets_agree
+
+    env.set_seed(2)
+    env.reset()
+    assert_presets_agree(env)
