@@ -28,8 +28,9 @@ import torch
 from torchrl.envs import TransformedEnv
 
 from talker_rl import schema
-from talker_rl.transforms import OBJECT_QUERIES_KEY, TOOL_NAMES, TOOL_TIME_KEY, make_evidence_pipeline
-from talker_rl.transforms._gating import _context_row, _image_row
+from talker_rl.transforms import make_evidence_pipeline
+from talker_rl.schema import OBJECT_QUERIES_KEY, TOOL_NAMES, TOOL_TIME_KEY
+from talker_rl.transforms._base import _context_row, _image_row
 
 
 def make_env(name: str, image_size: int):
@@ -156,7 +157,6 @@ def main() -> None:
         raw.block(sequence[:3])  # warm-up (renderer, caches)
         wrapped.block(sequence[:3])
         raw, wrapped = _Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True)
-        timers = [_Timed(t) for t in pipeline]
         raw_blocks, wrapped_blocks = [], []
         for start in range(0, len(sequence), args.block):
             chunk = sequence[start : start + args.block]
@@ -165,6 +165,11 @@ def main() -> None:
         raw_step = statistics.median(raw_blocks)
         wrapped_step = statistics.median(wrapped_blocks)
         step_times, keyframes, last = wrapped.step_times, wrapped.keyframes, wrapped.td
+        # per-transform times in a second, instrumented pass (the timers cost time themselves,
+        # so they stay out of the overhead figures above)
+        timed = _Stepper(wrapped_env, wrapped=True)
+        timers = [_Timed(t) for t in pipeline]
+        timed.block(sequence)
         n_kf = sum(keyframes)
         kf_times = [s for s, k in zip(step_times, keyframes) if k]
         other = [s for s, k in zip(step_times, keyframes) if not k]

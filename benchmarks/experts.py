@@ -25,6 +25,10 @@ DEFAULT_ENVS = [
     "robosuite:PickPlaceMilk",
     "robosuite:Stack",
     "g1-tabletop:pick-place",
+    # grounding tasks: the instruction names one of several look-alike objects
+    "g1-tabletop:pick-named",
+    "g1-tabletop:stack-named",
+    "robosuite:PickPlaceNamed",
     "metaworld:pick-place-v3",
     "metaworld:reach-v3",
     "metaworld:drawer-open-v3",

@@ -2,9 +2,11 @@
 
 Subcommands:
     collect       scripted demonstrations on disk (resumable), with an MP4 of a demo
-    data-engine   annotate saved demos with evidence and captions; print the data-engine table
-    train-sft     supervised fine-tuning of the in-context policy on (annotated) demos
-    eval          success rates of a checkpoint over seeded episodes, overlay videos
+    data-engine   annotate saved demos with evidence and captions (--write-to OUT: the captioned
+                  demos + annotation.json); print the data-engine table
+    train-sft     supervised fine-tuning of the in-context policy on annotated demos (--evidence none: BC)
+    eval          success rates of a checkpoint over seeded episodes (--num-envs N workers), overlay
+                  videos; prints the summary table, then the JSON summary
     quickstart    collect -> annotate -> train BC and In-Context -> eval -> report.md
     envs          list the env names every command accepts
 
@@ -30,7 +32,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "data-engine": (
         "talker_rl.scripts.data_engine",
         "DataEngineConfig",
-        "annotate demos with evidence and captions, print the data-engine table",
+        "annotate demos with evidence and captions (--write-to OUT), print the data-engine table",
     ),
     "train-sft": ("talker_rl.scripts.train_sft", "TrainSFTConfig", "supervised fine-tuning on demos"),
     "eval": (
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = module.run(config)
     table = summary.pop("table", None)
     if table is not None:
-        # a report meant for people (the data-engine table) comes first, as text
+        # a report meant for people (the data-engine or evaluation table) comes first, as text
         sys.stdout.write(str(table).rstrip() + "\n\n")
     sys.stdout.write(json.dumps(summary, indent=1, default=str) + "\n")
     return 0

@@ -88,6 +88,13 @@ __all__ = [
     "OBJECT_OBJECT_OFFSET_KEY",
     "OBJECT_OBJECT_DEPTH_DIFF_KEY",
     "OBJECT_OBJECT_RELATION_KEY",
+    "DECISION_KEY",
+    "DECISIONS_SINCE_KEYFRAME_KEY",
+    "CHUNK_STEP_KEY",
+    "KEYFRAME_PENDING_KEY",
+    "EPISODE_SEED_KEY",
+    "EPISODE_STEP_KEY",
+    "TRAJ_IDS_KEY",
     "PROMPT_KEY",
     "INPUT_IDS_KEY",
     "ATTENTION_MASK_KEY",
@@ -96,6 +103,28 @@ __all__ = [
     "SEGMENT_IDS_KEY",
     "PROMPT_TRUNCATED_KEY",
     "GENERATED_CAPTION_KEY",
+    # GRPO stage
+    "ACTION_LOGITS_KEY",
+    "ACTION_LOG_PROBS_KEY",
+    "REF_LOG_PROBS_KEY",
+    "GENERATED_TOKEN_MASK_KEY",
+    "ADVANTAGE_KEY",
+    "GROUP_ID_KEY",
+    "GRPO_KEY",
+    "GROUP_REWARD_STD_KEY",
+    "ZERO_VARIANCE_GROUP_KEY",
+    "TOOL_CALL_PARSED_KEY",
+    "FORMAT_OK_KEY",
+    # prompt codes shared by the prompt builder and the losses
+    "TEXT_LOGITS_KEY",
+    "SEGMENT_PAD",
+    "SEGMENT_INSTRUCTION",
+    "SEGMENT_IMAGE",
+    "SEGMENT_STATE",
+    "SEGMENT_EVIDENCE",
+    "SEGMENT_SEPARATOR",
+    "SEGMENT_ACTION",
+    "SCHEMES",
 ]
 
 # -- Environment outputs ------------------------------------------------------
@@ -216,6 +245,27 @@ OBJECT_OBJECT_DEPTH_DIFF_KEY: NestedKey = (
 #: Qualitative relation of object ``i`` to object ``j``, int64 ``[K, K, 3]``.
 OBJECT_OBJECT_RELATION_KEY: NestedKey = (EVIDENCE_KEY, "relations", "object_object")
 
+# -- Gate and seed state (read from the previous step, written for the next) ---
+#: This step is a decision step of a policy acting in chunks of ``H``
+#: (``KeyframeGate(decision_every=H)``), bool ``[1]``; every step when ``H = 1``.
+#: Keyframes fall on decision steps only.
+DECISION_KEY: NestedKey = (EVIDENCE_KEY, "decision")
+#: Decisions since the last keyframe, int64 ``[1]`` (0 on a keyframe).
+DECISIONS_SINCE_KEYFRAME_KEY: NestedKey = (EVIDENCE_KEY, "decisions_since_keyframe")
+#: Steps since the last decision step, int64 ``[1]`` in ``[0, H)``.
+CHUNK_STEP_KEY: NestedKey = (EVIDENCE_KEY, "chunk_step")
+#: A trigger (gripper change, request) seen since the last decision, bool
+#: ``[1]``: the next decision step is a keyframe.
+KEYFRAME_PENDING_KEY: NestedKey = (EVIDENCE_KEY, "keyframe_pending")
+#: Seed of the episode, int64 ``[1]``, written at reset by
+#: :class:`~talker_rl.transforms.EpisodeSeed`; random transforms draw from
+#: (episode seed, episode step, their own seed).
+EPISODE_SEED_KEY: NestedKey = (EVIDENCE_KEY, "episode_seed")
+#: Steps since the reset, int64 ``[1]`` (0 at the reset).
+EPISODE_STEP_KEY: NestedKey = (EVIDENCE_KEY, "episode_step")
+#: Trajectory ids written by torchrl collectors, a ``traj_key`` for forward's time mode.
+TRAJ_IDS_KEY: NestedKey = ("collector", "traj_ids")
+
 
 # -- Policy prompts (talker_rl.modules) ------------------------------------
 PROMPT_KEY: NestedKey = "prompt"
@@ -243,3 +293,47 @@ PROMPT_TRUNCATED_KEY: NestedKey = (PROMPT_KEY, "truncated_tokens")
 #: (Gen-CoT), str (NonTensor). Kept at the root, like every string of the
 #: schema (torchrl 0.14.1's ParallelEnv cannot copy strings in sub-tensordicts).
 GENERATED_CAPTION_KEY: NestedKey = "generated_caption"
+#: Next-token logits of every prompt position, float ``[L, vocab]`` (position
+#: ``i`` predicts the token at ``i + 1``), written by a policy's teacher-forced
+#: pass (``InContextVLA(..., logits_only=True)``) and read by
+#: :class:`~talker_rl.objectives.MaskedBCLoss`.
+TEXT_LOGITS_KEY: NestedKey = (PROMPT_KEY, "text_logits")
+#: Segment codes of ``SEGMENT_IDS_KEY`` (shared by the prompt builder and the
+#: losses, which never import the policy package).
+SEGMENT_PAD: int = 0
+SEGMENT_INSTRUCTION: int = 1
+SEGMENT_IMAGE: int = 2
+SEGMENT_STATE: int = 3
+SEGMENT_EVIDENCE: int = 4
+SEGMENT_SEPARATOR: int = 5
+SEGMENT_ACTION: int = 6
+#: The three supervision schemes of the paper's ablation, (c), (b), (a).
+SCHEMES: tuple[str, ...] = ("inject-action-only", "inject-supervise-text", "generate")
+
+
+# -- GRPO stage (talker_rl.objectives.GRPOLoss) ----------------------------
+#: Action-token logits a token policy writes, float ``[H, A, V]`` (torchrl's
+#: ``VLAWrapperBase`` convention); any policy read by the losses writes them here.
+ACTION_LOGITS_KEY: NestedKey = (VLA_ACTION_KEY, "logits")
+#: Per-token log-probs of the sampled action tokens under the behaviour
+#: policy, float ``[H, A]`` (written at sampling time, torchrl's convention).
+ACTION_LOG_PROBS_KEY: NestedKey = (VLA_ACTION_KEY, "log_probs")
+#: The same tokens' log-probs under the frozen reference (SFT) policy, float ``[H, A]``.
+REF_LOG_PROBS_KEY: NestedKey = (VLA_ACTION_KEY, "ref_log_probs")
+#: Tokens the policy produced and that enter the GRPO ratio, bool ``[H, A]``
+#: (optional; without it every token of a non-padded chunk step counts).
+GENERATED_TOKEN_MASK_KEY: NestedKey = (VLA_ACTION_KEY, "generated_mask")
+#: Group-relative advantage of the trajectory a decision belongs to, float ``[1]``.
+ADVANTAGE_KEY: NestedKey = "advantage"
+#: Group of a trajectory (rollouts from one instruction and initial state), int64 ``[1]``.
+GROUP_ID_KEY: NestedKey = "group_id"
+GRPO_KEY: NestedKey = "grpo"
+#: Sample standard deviation of the rewards of the row's group, float ``[1]``.
+GROUP_REWARD_STD_KEY: NestedKey = (GRPO_KEY, "group_reward_std")
+#: The row's group has all-equal rewards (advantage 0), bool ``[1]``.
+ZERO_VARIANCE_GROUP_KEY: NestedKey = (GRPO_KEY, "zero_variance_group")
+#: The tool call the policy emitted this step parsed (or none was emitted), bool ``[1]``.
+TOOL_CALL_PARSED_KEY: NestedKey = (EVIDENCE_KEY, "tool_call_parsed")
+#: Every tool call of the episode so far parsed, bool ``[1]`` (state of
+#: :class:`~talker_rl.transforms.SparseTaskReward`, the format term of Eq. 5).
+FORMAT_OK_KEY: NestedKey = (EVIDENCE_KEY, "format_ok")

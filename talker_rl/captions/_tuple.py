@@ -60,12 +60,11 @@ DEPTH_DEAD_ZONE: float = 0.05
 #: A VLM-sourced position is stated with coordinates only at or above this confidence.
 VLM_COORDINATE_CONFIDENCE: float = 0.8
 
-# Root-level string keys written by talker_rl.transforms (see talker_rl/transforms/_keys.py);
-# repeated here as defaults so that the captions package imports without the transforms.
-_OBJECT_QUERIES_KEY: NestedKey = "object_queries"
-_OBJECT_DESCRIPTIONS_KEY: NestedKey = "object_descriptions"
-_MATCHES_UV_KEY: NestedKey = (schema.EVIDENCE_KEY, "objects", "matches_uv")
-_MATCHES_MASK_KEY: NestedKey = (schema.EVIDENCE_KEY, "objects", "matches_mask")
+# Keys written by talker_rl.transforms; they live in talker_rl.schema like every key.
+_OBJECT_QUERIES_KEY: NestedKey = schema.OBJECT_QUERIES_KEY
+_OBJECT_DESCRIPTIONS_KEY: NestedKey = schema.OBJECT_DESCRIPTIONS_KEY
+_MATCHES_UV_KEY: NestedKey = schema.OBJECTS_MATCHES_UV_KEY
+_MATCHES_MASK_KEY: NestedKey = schema.OBJECTS_MATCHES_MASK_KEY
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,10 @@ def make_env(name: str, **kwargs):
     ``"metaworld:pick-place-v3"``, or ``"testing:point"`` (a tiny
     physics-free scene for tests and tutorials); ``kwargs`` go to the env's constructor.
 
+    Grounding tasks, whose instruction names one of several look-alike objects:
+    ``"g1-tabletop:pick-named"``, ``"g1-tabletop:stack-named"`` (``num_objects=``
+    sets how many) and ``"robosuite:PickPlaceNamed"``.
+
     Raises:
         ValueError: for an unknown family or task (the message lists the names).
     """

@@ -27,6 +27,7 @@ ROBOSUITE_TASKS: tuple[str, ...] = (
     "PickPlaceBread",
     "PickPlaceCereal",
     "PickPlaceMilk",
+    "PickPlaceNamed",
     "Stack",
 )
 
@@ -49,6 +50,9 @@ _PICK_PLACE = {
 
 # Ready pose of the G1 arms (radians), replacing robosuite-models' default.
 _G1_READY_POSE = {"shoulder_pitch_joint": -1.0, "elbow_pitch_joint": 0.9}
+
+# robosuite's PickPlace objects in its own order (its bin index = position here).
+_PICK_PLACE_OBJECTS = ("PickPlaceMilk", "PickPlaceBread", "PickPlaceCereal", "PickPlaceCan")
 
 _DEFAULT_MAX_STEPS = {"Lift": 200, "Stack": 300}
 _PICK_PLACE_MAX_STEPS = 400
@@ -113,6 +117,15 @@ class RobosuiteEnv(MujocoTaskEnv):
       ``"stack the red cube on the green cube"``,
       ``"place the can in the bottom right bin"`` (bread: bottom left, cereal
       box: top right, milk carton: top left).
+    * ``PickPlaceNamed`` (grounding): robosuite's ``PickPlace`` with all four
+      objects in the source bin at random places (``single_object_mode=0``);
+      each episode one of them, drawn from the env's rng, is named, e.g.
+      ``"place the cereal box in the top right bin"``. Slots: the target, its
+      compartment, then the three other objects in robosuite's order (milk
+      carton, bread, cereal box, can), ``K = 5``. Look-alikes: the milk carton
+      and the cereal box are both boxes, the cereal box and the can are both
+      red; the bread has none. Success: the named object alone is in its
+      compartment (robosuite's per-object test), the others may stay.
     * ``success``: robosuite's ``_check_success()``.
 
     The action is robosuite's action vector, in ``[-1, 1]``; :attr:`action_layout`
@@ -211,13 +224,21 @@ class RobosuiteEnv(MujocoTaskEnv):
             device=device,
         )
         self.task = task
+        #: The ``PickPlace<Obj>`` task whose object is the target now (``None``
+        #: for Lift and Stack); drawn at every reset for ``PickPlaceNamed``.
+        self.target_task: str | None = task if task in _PICK_PLACE else None
+        if task == "PickPlaceNamed":
+            self.target_task = _PICK_PLACE_OBJECTS[0]
         self.robot_name = robot
         self._camera_name = camera
         robosuite = _import_robosuite()
         from robosuite.controllers import load_composite_controller_config
 
+        named = task == "PickPlaceNamed"
         self._env = robosuite.make(
-            task,
+            "PickPlace" if named else task,
+            # every object in the source bin; success is judged on the named one
+            **({"single_object_mode": 0} if named else {}),
             robots=robot,
             controller_configs=load_composite_controller_config(controller="BASIC", robot=robot),
             has_renderer=False,
@@ -322,13 +343,27 @@ class RobosuiteEnv(MujocoTaskEnv):
                 _TaskObject("red cube", body(env.cubeA.root_body)),
                 _TaskObject("green cube", body(env.cubeB.root_body)),
             ]
-        obj_name, bin_index, obj_phrase, bin_phrase = _PICK_PLACE[self.task]
-        target = next(obj for obj in env.objects if obj.name == obj_name)
+        _, bin_index, obj_phrase, bin_phrase = _PICK_PLACE[self.target_task]
         bin_id = body("bin2")
-        return [
-            _TaskObject(obj_phrase, body(target.root_body)),
+        slots = [
+            _TaskObject(obj_phrase, body(self.target_object.root_body)),
             _TaskObject(bin_phrase, bin_id, self._compartment_centre(bin_id, bin_index)),
         ]
+        if self.task == "PickPlaceNamed":
+            for other in _PICK_PLACE_OBJECTS:
+                if other != self.target_task:
+                    name, _, phrase, _ = _PICK_PLACE[other]
+                    suite_object = next(obj for obj in env.objects if obj.name == name)
+                    slots.append(_TaskObject(phrase, body(suite_object.root_body)))
+        return slots
+
+    @property
+    def target_object(self):
+        """robosuite's ``MujocoObject`` of the PickPlace target (``None`` for Lift, Stack)."""
+        if self.target_task is None:
+            return None
+        name = _PICK_PLACE[self.target_task][0]
+        return next(obj for obj in self._env.objects if obj.name == name)
 
     def _compartment_centre(self, bin_id: int, bin_index: int) -> np.ndarray:
         """Floor centre of compartment ``bin_index`` of the goal bin (robosuite's
@@ -357,7 +392,7 @@ class RobosuiteEnv(MujocoTaskEnv):
             return "pick up the red cube"
         if self.task == "Stack":
             return "stack the red cube on the green cube"
-        _, _, obj_phrase, bin_phrase = _PICK_PLACE[self.task]
+        _, _, obj_phrase, bin_phrase = _PICK_PLACE[self.target_task]
         return f"place the {obj_phrase} in the {bin_phrase}"
 
     @property
@@ -369,7 +404,7 @@ class RobosuiteEnv(MujocoTaskEnv):
         # its goal compartment (robosuite's visual objects): count them as part
         # of the goal bin, so that the compartment centre falls on the bin.
         lut = super()._geom_instance()
-        if self.task in _PICK_PLACE:
+        if self.target_task is not None:
             model = self.mj_model
             ghosts = {int(model.body(obj.root_body).id) for obj in self._env.visual_objects}
             bin_id = self._objects[1].body_id
@@ -390,6 +425,9 @@ class RobosuiteEnv(MujocoTaskEnv):
         self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
         self._env.reset()
         self._gripper_command[:] = 0.0
+        if self.task == "PickPlaceNamed":
+            self.target_task = _PICK_PLACE_OBJECTS[int(rng.integers(len(_PICK_PLACE_OBJECTS)))]
+            self._objects = self._task_objects()
 
     def _sim_step(self, action: np.ndarray) -> None:
         for arm, (start, stop) in enumerate(self._gripper_slices):
@@ -397,7 +435,10 @@ class RobosuiteEnv(MujocoTaskEnv):
         self._env.step(action)
 
     def _sim_success(self) -> bool:
-        return bool(self._env._check_success())
+        success = bool(self._env._check_success())
+        if self.task == "PickPlaceNamed":  # robosuite's test updates every object's flag
+            return bool(self._env.objects_in_bins[_PICK_PLACE[self.target_task][1]])
+        return success
 
     def _sim_state(self) -> np.ndarray:
         import mujoco

@@ -54,7 +54,22 @@ __all__ = [
 #: Tasks: name -> instruction template (``{object}``, ``{receptacle}``).
 TABLETOP_TASKS: dict[str, str] = {
     "pick-place": "put the {object} in the {receptacle}",
+    "pick-named": "put the {object} in the {receptacle}",
+    "stack-named": "put the {object} on the {receptacle}",
 }
+
+#: Pickable objects per task: ``(default, minimum)``. ``"pick-place"`` always
+#: places two (a cube and a can); ``"pick-named"`` places ``num_objects``.
+_TASK_NUM_OBJECTS: dict[str, tuple[int, int]] = {
+    "pick-place": (2, 2),
+    "pick-named": (3, 3),
+    "stack-named": (4, 4),
+}
+# Half width (m) of the base's top kept clear around a stack-named base.
+_BASE_MARGIN = 0.03
+
+#: Pickable shapes; each (colour, shape) pair appears at most once per scene.
+_SHAPES: tuple[str, ...] = ("cube", "can")
 
 #: Camera options -> model camera names (wrist cameras need ``wrist_cameras=True``).
 TABLETOP_CAMERAS: dict[str, str] = {
@@ -134,6 +149,10 @@ _ROBOT_CONTYPE = 1
 _SCENE_COLLISION = dict(contype=4, conaffinity=1 | 2 | 4)
 
 
+class _LayoutError(ValueError):
+    """No placement of the task objects fits the workspace."""
+
+
 def g1_mjcf_path() -> Path:
     """Path of the Unitree G1 ``robot.xml`` shipped by ``robosuite-models``.
 
@@ -205,6 +224,25 @@ class MJCFTabletopEnv(MujocoTaskEnv):
     (xy), its bottom within 1.5 cm of the bin floor, and no finger touches it
     (released).
 
+    Task ``"pick-named"`` (grounding): ``num_objects`` pickable objects
+    (default 3) and the bin, with the same instruction and success test. The
+    target's colour and shape are drawn each episode; the first distractor has
+    the target's shape in another colour, the second the target's colour in
+    the other shape, further ones any unused (colour, shape) pair, so only the
+    full name ``"{colour} {shape}"`` picks out the target. Slots: ``[target,
+    receptacle, distractors...]`` (``K = num_objects + 1``). Objects not used
+    by a scene are parked on the floor far outside every camera.
+
+    Task ``"stack-named"`` (grounding): ``num_objects`` pickable objects
+    (default 4), no bin; the instruction names the object to move and the
+    object to put it on, ``"put the {object} on the {base}"``, e.g. ``"put
+    the red cube on the green cube"``. The base has the target's shape in
+    another colour; the next two objects are look-alikes, the target's
+    colour in the other shape and the base's colour in the other shape;
+    further ones any unused pair. Slots ``[target, base, distractors...]``
+    (``K = num_objects``). Success: the target's centre is within the base's
+    top half width (xy), its bottom within 1 cm of the base's top, released.
+
     Action (``[-1, 1]`` everywhere), see the module docstring for the two
     layouts. With ``arm_joints`` (the G1): per arm ``[joint targets...,
     gripper]``, joint target ``a`` meaning ``low + (a + 1) / 2 * (high - low)``
@@ -244,6 +282,9 @@ class MJCFTabletopEnv(MujocoTaskEnv):
 
     Keyword Args:
         task (str): a key of :data:`TABLETOP_TASKS`. Default ``"pick-place"``.
+        num_objects (int | None): pickable objects in the scene (``None``: the
+            task's default; ``"pick-place"`` only takes 2, ``"pick-named"``
+            3 to 8, ``"stack-named"`` 4 to 8, as many as ``workspace`` holds).
         camera (str): the evidence camera, a key of :data:`TABLETOP_CAMERAS`
             (``"left_wrist"``/``"right_wrist"`` need ``wrist_cameras``).
         wrist_cameras (bool): add a camera on each gripper's palm.
@@ -277,7 +318,8 @@ class MJCFTabletopEnv(MujocoTaskEnv):
     Raises:
         FileNotFoundError: when ``robot_mjcf`` does not exist.
         ValueError: for an unknown ``task`` or ``camera`` (listing the
-            available ones), an eef site, joint or body missing from the MJCF
+            available ones), a ``num_objects`` the task does not take or the
+            workspace cannot hold, an eef site, joint or body missing from the MJCF
             (listing those it has), or inconsistent per-arm arguments.
 
     Example:
@@ -296,6 +338,7 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         robot_mjcf: str | os.PathLike,
         *,
         task: str = "pick-place",
+        num_objects: int | None = None,
         camera: str = "head",
         wrist_cameras: bool = False,
         eef_sites: Sequence[str] | None = None,
@@ -359,6 +402,26 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             raise ValueError(f"Unknown camera {camera!r}{hint}. Available: {available_cameras}.")
         if float(control_freq) <= 0:
             raise ValueError(f"control_freq must be > 0, got {control_freq}.")
+        default_count, min_count = _TASK_NUM_OBJECTS[task]
+        if num_objects is None:
+            num_objects = default_count
+        max_count = default_count if task == "pick-place" else len(_SHAPES) * len(_OBJECT_COLOURS)
+        if isinstance(num_objects, bool) or not isinstance(num_objects, (int, np.integer)):
+            raise TypeError(f"num_objects must be an int, got {type(num_objects).__name__}.")
+        if not min_count <= int(num_objects) <= max_count:
+            raise ValueError(
+                f"num_objects={num_objects} is out of range for task={task!r}: it takes "
+                f"{min_count} to {max_count} objects (each colour and shape pair at most once); "
+                f"pass num_objects in [{min_count}, {max_count}]."
+            )
+        self.num_objects = int(num_objects)
+        # bodies per shape: enough for any scene the task draws
+        per_shape = 1 if task == "pick-place" else min(self.num_objects, len(_OBJECT_COLOURS))
+        self._pool = {
+            shape: [shape if i == 0 else f"{shape}_{i}" for i in range(per_shape)]
+            for shape in _SHAPES
+        }
+        self._pickables = [name for names in self._pool.values() for name in names]
         self.task = task
         self.robot_mjcf = path
         self._camera_option = camera
@@ -468,25 +531,32 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         self._grip_cmd = np.full(num_arms, -1.0)
 
         # task objects
-        self._objects = {name: model.body(name).id for name in ("cube", "can", "bin")}
+        self._objects = {name: model.body(name).id for name in (*self._pickables, "bin")}
         self._object_geoms = {
             name: [g for g in range(model.ngeom) if model.geom_bodyid[g] == body]
             for name, body in self._objects.items()
         }
         self._free_qpos = {
             name: int(model.jnt_qposadr[model.body_jntadr[self._objects[name]]])
-            for name in ("cube", "can")
+            for name in self._pickables
         }
         self._free_dof = {
             name: int(model.jnt_dofadr[model.body_jntadr[self._objects[name]]])
-            for name in ("cube", "can")
+            for name in self._pickables
         }
         self._slots = ["cube", "bin", "can"]
         self._names = ["red cube", "blue bin", "green can"]
         self._instruction = TABLETOP_TASKS[task].format(
             object=self._names[0], receptacle=self._names[1]
         )
-        self._sim_reset(np.random.default_rng(0))
+        try:
+            self._sim_reset(np.random.default_rng(0))
+        except _LayoutError as err:
+            raise ValueError(
+                f"num_objects={self.num_objects} does not fit workspace={self.workspace} of "
+                f"task={task!r} ({err}): the bin and {self.num_objects} objects with grasping "
+                "clearance need more room; pass a smaller num_objects or a larger workspace."
+            ) from None
         self._build_specs(
             action_low=-1.0,
             action_high=1.0,
@@ -649,10 +719,12 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             fovy=55.0,
         )
         # objects: free bodies placed at reset
-        for name, kind, size in (
-            ("cube", mujoco.mjtGeom.mjGEOM_BOX, [_CUBE_HALF] * 3),
-            ("can", mujoco.mjtGeom.mjGEOM_CYLINDER, [_CAN_RADIUS, _CAN_HALF_HEIGHT, 0]),
-        ):
+        kinds = {
+            "cube": (mujoco.mjtGeom.mjGEOM_BOX, [_CUBE_HALF] * 3),
+            "can": (mujoco.mjtGeom.mjGEOM_CYLINDER, [_CAN_RADIUS, _CAN_HALF_HEIGHT, 0]),
+        }
+        for name in self._pickables:
+            kind, size = kinds[self._shape_of(name)]
             body = world.add_body(name=name, pos=[0.3, 0.0, h + 0.1])
             body.add_freejoint(name=f"{name}_joint")
             body.add_geom(
@@ -766,7 +838,8 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             for j in range(model.njnt)
             if model.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
             and int(model.jnt_qposadr[j]) not in gripper_joints
-            and model.jnt_bodyid[j] not in {model.body(n).id for n in ("cube", "can", "bin")}
+            and model.jnt_bodyid[j]
+            not in {model.body(n).id for n in (*self._pickables, "bin")}
         ]
         self._generic_joint_qpos = model.jnt_qposadr[joints].astype(int)
         rng = model.jnt_range[joints]
@@ -834,39 +907,94 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             if arm.gripper is not None:
                 data.ctrl[arm.finger_actuators] = GRIPPER_OPEN_WIDTH
 
-        # scene: target shape, colours, placements
-        target = "cube" if rng.random() < 0.5 else "can"
-        distractor = "can" if target == "cube" else "cube"
-        colours = rng.permutation(list(_OBJECT_COLOURS))[:2]
+        # scene: the (colour, shape) of each object, colours, placements
+        # (the draws keep the order of the first "pick-place" release: same seeds, same scenes)
+        looks = self._draw_looks(rng)
         bin_colour = list(_RECEPTACLE_COLOURS)[int(rng.integers(len(_RECEPTACLE_COLOURS)))]
-        for name, colour in ((target, colours[0]), (distractor, colours[1])):
-            model.geom_rgba[self._object_geoms[name]] = [*_OBJECT_COLOURS[str(colour)], 1.0]
         model.geom_rgba[self._object_geoms["bin"]] = [*_RECEPTACLE_COLOURS[bin_colour], 1.0]
-        self._slots = [target, "bin", distractor]
-        self._names = [f"{colours[0]} {target}", f"{bin_colour} bin", f"{colours[1]} {distractor}"]
+        used = {shape: 0 for shape in _SHAPES}
+        bodies = []
+        for colour, shape in looks:
+            body = self._pool[shape][used[shape]]
+            used[shape] += 1
+            bodies.append(body)
+            model.geom_rgba[self._object_geoms[body]] = [*_OBJECT_COLOURS[colour], 1.0]
+        names = [f"{colour} {shape}" for colour, shape in looks]
+        h = self.table_height
+        if self.task == "stack-named":
+            self._slots, self._names = bodies, names
+            target_xy, base_xy, others_xy = self._sample_layout(
+                rng, len(bodies) - 2, receptacle_margin=_BASE_MARGIN
+            )
+            placed = dict(zip(bodies, [target_xy, base_xy, *others_xy]))
+            # the bin is not part of this task: parked far outside every camera
+            model.body_pos[self._objects["bin"]] = [-6.0, -6.0, 0.5 * _BIN_HEIGHT]
+        else:
+            self._slots = [bodies[0], "bin", *bodies[1:]]
+            self._names = [names[0], f"{bin_colour} bin", *names[1:]]
+            target_xy, bin_xy, others_xy = self._sample_layout(rng, len(bodies) - 1)
+            model.body_pos[self._objects["bin"]] = [*bin_xy, h + 0.5 * _BIN_HEIGHT]
+            placed = dict(zip(bodies, [target_xy, *others_xy]))
         self._instruction = TABLETOP_TASKS[self.task].format(
             object=self._names[0], receptacle=self._names[1]
         )
-
-        target_xy, bin_xy, other_xy = self._sample_layout(rng)
-        h = self.table_height
-        model.body_pos[self._objects["bin"]] = [*bin_xy, h + 0.5 * _BIN_HEIGHT]
-        for name, xy in ((target, target_xy), (distractor, other_xy)):
-            half = _CUBE_HALF if name == "cube" else _CAN_HALF_HEIGHT
-            yaw = rng.uniform(-0.5, 0.5) if name == "cube" else 0.0
+        for k, name in enumerate(self._pickables):
+            half = self._half_height(name)
+            if name in placed:
+                xy, z = placed[name], h + half
+                yaw = rng.uniform(-0.5, 0.5) if self._shape_of(name) == "cube" else 0.0
+            else:  # parked on the floor, far outside every camera
+                xy, z, yaw = np.array([6.0 + 0.2 * k, 6.0]), half, 0.0
             adr = self._free_qpos[name]
-            data.qpos[adr : adr + 7] = [*xy, h + half, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+            data.qpos[adr : adr + 7] = [*xy, z, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
             data.qvel[self._free_dof[name] : self._free_dof[name] + 6] = 0.0
         mujoco.mj_forward(model, data)
 
-    def _sample_layout(self, rng: np.random.Generator):
-        """Object, bin and distractor centres (xy) on the table.
+    @staticmethod
+    def _shape_of(body: str) -> str:
+        return body.split("_")[0]
+
+    def _half_height(self, body: str) -> float:
+        return _CUBE_HALF if self._shape_of(body) == "cube" else _CAN_HALF_HEIGHT
+
+    def _draw_looks(self, rng: np.random.Generator) -> list[tuple[str, str]]:
+        """``(colour, shape)`` of each pickable object, target first, all distinct.
+
+        ``"pick-place"``: a cube and a can in two colours (target shape drawn).
+        ``"pick-named"``: the target, then a look-alike of the same shape, a
+        look-alike of the same colour, then unused pairs drawn at random.
+        """
+        shape, other = _SHAPES if rng.random() < 0.5 else _SHAPES[::-1]
+        colours = [str(c) for c in rng.permutation(list(_OBJECT_COLOURS))]
+        if self.task == "pick-place":
+            return [(colours[0], shape), (colours[1], other)]
+        looks = [(colours[0], shape), (colours[1], shape), (colours[0], other)]
+        if self.task == "stack-named":  # the base's look-alike in colour, too
+            looks.append((colours[1], other))
+        rest = [(c, s) for c in colours for s in _SHAPES if (c, s) not in looks]
+        order = rng.permutation(len(rest))
+        looks += [rest[i] for i in order[: self.num_objects - len(looks)]]
+        return looks
+
+    def _sample_layout(
+        self, rng: np.random.Generator, num_distractors: int = 1, *, receptacle_margin=None
+    ):
+        """Object, receptacle (bin or stack base) and distractor centres (xy) on the table.
 
         With two arms the object and the bin are drawn on the same side (the
         half of the table nearer one arm) so that one arm can reach both.
+        Distractors keep 12 cm from the target (the open gripper spans ~6 cm
+        either side of it), clear of the bin walls, and 7 cm from each other.
+
+        ``receptacle_margin`` is the receptacle's half width (default: the
+        bin's); a stack base keeps the distractors 12 cm away like the target.
+
+        Raises:
+            _LayoutError: when no layout is found in 1000 draws.
         """
         (x_min, x_max), (y_min, y_max) = self.workspace
-        bin_margin = _BIN_INNER_HALF + _BIN_WALL
+        bin_margin = _BIN_INNER_HALF + _BIN_WALL if receptacle_margin is None else receptacle_margin
+        clear = bin_margin + 0.04 if receptacle_margin is None else 0.12
         side = 1.0 if rng.random() < 0.5 else -1.0
         y_mid = 0.5 * (y_min + y_max)
         for _ in range(1000):
@@ -886,18 +1014,32 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             else:
                 obj = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
                 tray = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
-            other = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
+            first = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
             # the open gripper spans ~6 cm either side of the object: keep the
-            # bin's walls and the distractor out of its way
-            if (
+            # bin's walls and the distractors out of its way
+            if not (
                 np.abs(obj - tray).max() > bin_margin + 0.075
-                and np.abs(other - tray).max() > bin_margin + 0.04
-                and np.linalg.norm(obj - other) > 0.12
+                and np.abs(first - tray).max() > clear
+                and np.linalg.norm(obj - first) > 0.12
             ):
-                return obj, tray, other
-        raise ValueError(
+                continue
+            others: list[np.ndarray] = [first]
+            for _ in range(50 * num_distractors):
+                if len(others) == num_distractors:
+                    break
+                other = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
+                if (
+                    np.abs(other - tray).max() > clear
+                    and np.linalg.norm(obj - other) > 0.12
+                    and all(np.linalg.norm(other - o) > 0.07 for o in others)
+                ):
+                    others.append(other)
+            others = others[:num_distractors] if num_distractors else []
+            if len(others) == num_distractors:
+                return obj, tray, others
+        raise _LayoutError(
             f"Could not place the task objects in workspace={self.workspace}: it is too "
-            "small for the bin and two objects; widen it."
+            f"small for the receptacle and {num_distractors + 1} objects; widen it."
         )
 
     def _generic_hold_ctrl(self) -> np.ndarray:
@@ -986,7 +1128,7 @@ class MJCFTabletopEnv(MujocoTaskEnv):
 
     def object_half_height(self, slot: int = 0) -> float:
         """Half height (m) of the pickable object in ``slot``."""
-        return _CUBE_HALF if self._slots[slot] == "cube" else _CAN_HALF_HEIGHT
+        return self._half_height(self._slots[slot])
 
     def bin_geometry(self) -> dict[str, float | np.ndarray]:
         """The bin's centre, inner half-width, floor-top height and wall-top height."""
@@ -998,8 +1140,26 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             "top_z": float(centre[2] + 0.5 * _BIN_HEIGHT),
         }
 
+    def place_geometry(self) -> dict[str, float | np.ndarray]:
+        """Where the task puts the target: :meth:`bin_geometry`, or for ``"stack-named"``
+        the base's top (``centre``, ``inner_half`` its half width, ``floor_z`` =
+        ``top_z`` its top height) and ``release_gap``, the height (m) above
+        ``floor_z`` at which an expert lets go of the target's bottom."""
+        if self.task != "stack-named":
+            return {**self.bin_geometry(), "release_gap": 0.03}
+        centre = self.mj_data.xpos[self._objects[self._slots[1]]].copy()
+        top = float(centre[2] + self.object_half_height(1))
+        half = _CUBE_HALF if self._shape_of(self._slots[1]) == "cube" else _CAN_RADIUS
+        return {"centre": centre, "inner_half": half, "floor_z": top, "top_z": top,
+                "release_gap": 0.008}
+
     def _sim_success(self) -> bool:
         pos = self.mj_data.xpos[self._objects[self._slots[0]]]
+        if self.task == "stack-named":
+            base = self.place_geometry()
+            on = bool(np.linalg.norm(pos[:2] - base["centre"][:2]) < base["inner_half"])
+            bottom = pos[2] - self.object_half_height(0)
+            return on and abs(bottom - base["top_z"]) < 0.01 and not self.fingers_touch(0)
         tray = self.bin_geometry()
         inside = bool(np.all(np.abs(pos[:2] - tray["centre"][:2]) < tray["inner_half"]))
         bottom = pos[2] - self.object_half_height(0)
@@ -1021,10 +1181,20 @@ def g1_tabletop(**kwargs) -> MJCFTabletopEnv:
     Raises:
         ModuleNotFoundError: when ``robosuite-models`` is not installed.
 
-    Example:
+    Examples:
         >>> env = g1_tabletop(render=False)
         >>> env.rollout(3)["next", "success"].shape
         torch.Size([3, 1])
+        >>> env.close()
+
+        A grounding task: the target shares its shape with one object and its
+        colour with another.
+
+        >>> env = g1_tabletop(task="pick-named", render=False)
+        >>> _ = env.set_seed(0)
+        >>> td = env.reset()
+        >>> td["language_instruction"], list(td["object_names"])
+        ('put the purple can in the blue bin', ['purple can', 'blue bin', 'red can', 'purple cube'])
         >>> env.close()
     """
     defaults = dict(

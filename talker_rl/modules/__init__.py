@@ -6,11 +6,12 @@
   Gen-CoT).
 * :class:`PromptBuilder` and the ``SEGMENT_*`` codes -- the
   ``[instruction, image, evidence, separator, actions]`` sequence and its
-  supervision masks for the three schemes of :data:`SCHEMES`.
+  supervision masks for the three schemes of :data:`SCHEMES`;
+  :class:`PromptTransform` writes them on replay-buffer samples.
 * :func:`load_default_tokenizer` -- the offline BPE tokenizer shipped with the package.
 * :class:`PatchImageEncoder`, :class:`HFVisionEncoder` -- image tokens.
 """
-from talker_rl.modules._keys import (
+from talker_rl.schema import (
     ATTENTION_MASK_KEY,
     GENERATED_CAPTION_KEY,
     INPUT_IDS_KEY,
@@ -31,7 +32,9 @@ from talker_rl.modules._prompt import (
     SEGMENT_PAD,
     SEGMENT_SEPARATOR,
     SEGMENT_STATE,
+    TEXT_LOGITS_KEY,
     PromptBuilder,
+    PromptTransform,
     Scheme,
 )
 from talker_rl.modules._tokenizer import (
@@ -45,12 +48,20 @@ from talker_rl.modules._tokenizer import (
     tokenizer_corpus,
     train_tokenizer,
 )
-from talker_rl.modules._vision import HFVisionEncoder, PatchImageEncoder, vision_encoder_from_config
+from talker_rl.modules._vision import (
+    HFVisionEncoder,
+    PatchImageEncoder,
+    SpatialSoftmaxEncoder,
+    make_vision_encoder,
+    vision_encoder_from_config,
+)
 
 __all__ = [
     "InContextVLA",
     "default_backbone_config",
     "PromptBuilder",
+    "PromptTransform",
+    "TEXT_LOGITS_KEY",
     "Scheme",
     "SCHEMES",
     "IGNORE_INDEX",
@@ -79,6 +90,8 @@ __all__ = [
     "tokenizer_corpus",
     "ensure_prompt_tokens",
     "PatchImageEncoder",
+    "SpatialSoftmaxEncoder",
+    "make_vision_encoder",
     "HFVisionEncoder",
     "vision_encoder_from_config",
 ]

@@ -15,6 +15,18 @@ key                             read / written                               mea
 ``"generated_caption"``         written, str (``evidence="generate"``)       the evidence the policy wrote
 ==============================  ===========================================  ====================================
 
+Logits only (losses): ``policy(td, logits_only=True)`` (or a policy built
+with ``logits_only=True``) samples nothing and writes the action logits
+``("vla_action", "logits")`` ``[*B, H, A, num_bins]``. When the tensordict
+carries prompts (``("prompt", "input_ids" | "attention_mask" |
+"segment_ids")`` ``[*B, L]``, written by
+:class:`~talker_rl.modules.PromptTransform`) this is a teacher-forced pass
+over them, which also writes ``("prompt", "text_logits")`` ``[*B, L, vocab]``
+(position ``i`` predicts token ``i + 1``): the keys
+:class:`~talker_rl.objectives.MaskedBCLoss` reads. Without prompts the
+policy builds its acting prompt from the instruction and the caption (the
+logits of :meth:`forward`, e.g. for GRPO's log-probs).
+
 Architecture: the prompt of :class:`~talker_rl.modules.PromptBuilder`
 (``[instruction, image, state, evidence, separator, action queries]``) is
 embedded -- text with the backbone's input embeddings, the image with a
@@ -58,16 +70,12 @@ from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules.vla import VLAWrapperBase
 
 from talker_rl import schema
-from talker_rl.modules._keys import (
-    ATTENTION_MASK_KEY,
-    GENERATED_CAPTION_KEY,
-    INPUT_IDS_KEY,
-    SEGMENT_IDS_KEY,
-)
+from talker_rl.schema import ATTENTION_MASK_KEY, GENERATED_CAPTION_KEY, INPUT_IDS_KEY, SEGMENT_IDS_KEY
 from talker_rl.modules._prompt import (
     SEGMENT_ACTION,
     SEGMENT_IMAGE,
     SEGMENT_STATE,
+    TEXT_LOGITS_KEY,
     PromptBuilder,
     Scheme,
     check_scheme,
@@ -187,6 +195,8 @@ class InContextVLA(VLAWrapperBase):
         output_mode (str): ``"both"`` (default: tokens and decoded chunk),
             ``"tokens"`` or ``"chunk"``.
         return_logits (bool): also write the action logits.
+        logits_only (bool): teacher-forced pass on every call (see above);
+            per call: ``policy(td, logits_only=True)``.
 
     Raises:
         ValueError: on inconsistent sizes (action bounds or tokenizer vs
@@ -216,6 +226,10 @@ class InContextVLA(VLAWrapperBase):
 
         caption: NestedKey | None = schema.CAPTION_KEY
         generated_caption: NestedKey = GENERATED_CAPTION_KEY
+        prompt_input_ids: NestedKey = INPUT_IDS_KEY
+        prompt_attention_mask: NestedKey = ATTENTION_MASK_KEY
+        prompt_segment_ids: NestedKey = SEGMENT_IDS_KEY
+        text_logits: NestedKey = TEXT_LOGITS_KEY
 
     def __init__(
         self,
@@ -248,6 +262,7 @@ class InContextVLA(VLAWrapperBase):
         log_probs_mode: Literal["token", "sequence"] = "token",
         output_mode: Literal["both", "tokens", "chunk"] = "both",
         return_logits: bool = False,
+        logits_only: bool = False,
     ) -> None:
         from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -300,6 +315,7 @@ class InContextVLA(VLAWrapperBase):
             action_tokenizer=action_tokenizer,
             output_mode=output_mode,
             return_logits=return_logits,
+            logits_only=logits_only,
             use_state=state_dim is not None,
             default_interaction_type=default_interaction_type,
             log_probs_mode=log_probs_mode,
@@ -341,6 +357,8 @@ class InContextVLA(VLAWrapperBase):
         forward_params = inspect.signature(self.model.base_model.forward).parameters
         self._cache_arg = "cache" if "cache" in forward_params else "past_key_values"
         self._in_forward = False
+        self._teacher_forced = False
+        self._text_logits: torch.Tensor | None = None
         self._generated: list[str] | None = None
         self._tensor_keys.caption = caption_key
         self._update_keys()
@@ -470,7 +488,7 @@ class InContextVLA(VLAWrapperBase):
 
         Returns:
             A ``TensorDict [B]`` holding the ``("prompt", ...)`` keys of
-            :mod:`talker_rl.modules._keys`.
+            :mod:`talker_rl.schema`.
 
         Raises:
             KeyError: when the instruction or the caption is missing.
@@ -553,6 +571,7 @@ class InContextVLA(VLAWrapperBase):
         input_ids: torch.Tensor,
         attention_mask: torch.Tensor,
         segment_ids: torch.Tensor,
+        _observations=None,
     ) -> TensorDict:
         """Teacher-forced pass over full prompts (training, log-probs).
 
@@ -584,7 +603,7 @@ class InContextVLA(VLAWrapperBase):
                 f"every prompt must end with chunk_size * action_dim = {n} action positions (left padding); "
                 "build the prompts with this policy's build_prompts."
             )
-        images, states, _ = self._observations(tensordict)
+        images, states = _observations if _observations is not None else self._observations(tensordict)[:2]
         embeds = self._embed_inputs(images, states, input_ids, segment_ids)
         attention_mask = attention_mask.bool()
         hidden = self._run(embeds, attention_mask, self._positions(attention_mask))
@@ -595,7 +614,32 @@ class InContextVLA(VLAWrapperBase):
         """The backbone's LM head on hidden states: ``[..., D] -> [..., vocab]``."""
         return self.model.get_output_embeddings()(hidden)
 
+    def _teacher_forced_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
+        keys = self._tensor_keys
+        hint = "Build the prompts with PromptTransform(policy.prompt_builder, scheme=...) (train-sft does it on the buffer)"
+        ids = self._require(tensordict, keys.prompt_input_ids, "prompt_input_ids", hint)
+        mask = self._require(tensordict, keys.prompt_attention_mask, "prompt_attention_mask", hint)
+        segments = self._require(tensordict, keys.prompt_segment_ids, "prompt_segment_ids", hint)
+        images, states, batch_shape = self._observations(tensordict)
+        if tuple(ids.shape[:-1]) != tuple(batch_shape):
+            raise ValueError(
+                f"prompts {tuple(ids.shape)} and images {tuple(batch_shape)} disagree on the batch shape; "
+                "build the prompts on the same batch."
+            )
+        length = ids.shape[-1]
+        outputs = self.sequence_outputs(
+            tensordict,
+            input_ids=ids.reshape(-1, length),
+            attention_mask=mask.reshape(-1, length),
+            segment_ids=segments.reshape(-1, length),
+            _observations=(images, states),
+        )
+        self._text_logits = self.text_logits(outputs.get("hidden")).reshape(*batch_shape, length, -1)
+        return outputs.get("action_logits").reshape(*batch_shape, self.chunk_size, self.action_dim, -1)
+
     def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
+        if self._teacher_forced and tensordict.get(self._tensor_keys.prompt_input_ids, None) is not None:
+            return self._teacher_forced_logits(tensordict)
         images, states, batch_shape = self._observations(tensordict)
         batch = images.shape[0]
         flat = tensordict.reshape(-1) if tensordict.batch_dims > 1 else tensordict
@@ -677,18 +721,27 @@ class InContextVLA(VLAWrapperBase):
         texts = [tok.decode([t for t in row if t >= 0], skip_special_tokens=False) for row in rows]
         return logits, texts
 
-    def forward(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+    def forward(self, tensordict: TensorDictBase, *, logits_only: bool = False, **kwargs) -> TensorDictBase:
         """Act: write action tokens, the decoded chunk and per-token log-probs (see the class docstring).
 
         In ``evidence="generate"`` mode the evidence is generated first and
-        written at ``"generated_caption"``.
+        written at ``"generated_caption"``. With ``logits_only=True`` (or
+        the constructor's ``logits_only``): the teacher-forced pass over the
+        tensordict's prompts, writing action and text logits only.
         """
         self._generated = None
+        self._text_logits = None
         self._in_forward = True
+        self._teacher_forced = bool(logits_only or self.logits_only)
         try:
-            out = super().forward(tensordict, **kwargs)
+            out = super().forward(tensordict, logits_only=logits_only, **kwargs)
         finally:
             self._in_forward = False
+            self._teacher_forced = False
+        if self._text_logits is not None:
+            text_logits, self._text_logits = self._text_logits, None
+            out.set(self._tensor_keys.text_logits, text_logits)
+            return out
         if self._generated is not None:
             texts, self._generated = self._generated, None
             key = self._tensor_keys.generated_caption

@@ -38,20 +38,34 @@ from collections.abc import Sequence
 from typing import Literal
 
 import torch
-from tensordict import TensorDict
+from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
 
-from talker_rl.modules._keys import (
+from talker_rl import schema
+from talker_rl.schema import (
     ATTENTION_MASK_KEY,
     INPUT_IDS_KEY,
     LABEL_MASK_KEY,
     LABELS_KEY,
     PROMPT_TRUNCATED_KEY,
+    SCHEMES,
+    SEGMENT_ACTION,
+    SEGMENT_EVIDENCE,
     SEGMENT_IDS_KEY,
+    SEGMENT_IMAGE,
+    SEGMENT_INSTRUCTION,
+    SEGMENT_PAD,
+    SEGMENT_SEPARATOR,
+    SEGMENT_STATE,
+    TEXT_LOGITS_KEY,
 )
 from talker_rl.modules._tokenizer import EVIDENCE_CLOSE, EVIDENCE_OPEN, SPECIAL_TOKENS, ensure_prompt_tokens
 
 __all__ = [
     "PromptBuilder",
+    "PromptTransform",
+    "TEXT_LOGITS_KEY",
     "Scheme",
     "SCHEMES",
     "IGNORE_INDEX",
@@ -64,18 +78,7 @@ __all__ = [
     "SEGMENT_ACTION",
 ]
 
-#: Segment codes of ``("prompt", "segment_ids")``.
-SEGMENT_PAD = 0
-SEGMENT_INSTRUCTION = 1
-SEGMENT_IMAGE = 2
-SEGMENT_STATE = 3
-SEGMENT_EVIDENCE = 4
-SEGMENT_SEPARATOR = 5
-SEGMENT_ACTION = 6
-
 Scheme = Literal["inject-action-only", "inject-supervise-text", "generate"]
-#: The three supervision schemes of the paper's ablation, (c), (b), (a).
-SCHEMES: tuple[str, ...] = ("inject-action-only", "inject-supervise-text", "generate")
 #: Label of positions without a target.
 IGNORE_INDEX = -100
 
@@ -418,3 +421,146 @@ class PromptBuilder:
         return TensorDict(
             {INPUT_IDS_KEY: ids, ATTENTION_MASK_KEY: mask, SEGMENT_IDS_KEY: segments}, batch_size=[batch]
         )
+
+
+def string_list(value, count: int, *, key: NestedKey, what: str) -> list[str]:
+    """The strings of a (nested) ``NonTensorStack`` / ``NonTensorData`` / str as a flat list of ``count``.
+
+    A single string is broadcast to ``count`` rows.
+
+    Raises:
+        ValueError: when the number of strings is neither 1 nor ``count``.
+        TypeError: when a leaf is not a str.
+
+    Examples:
+        >>> from tensordict import NonTensorStack
+        >>> string_list(NonTensorStack(NonTensorStack("a", "b"), NonTensorStack("c", "d")), 4, key="k", what="x")
+        ['a', 'b', 'c', 'd']
+        >>> string_list("same", 2, key="k", what="x")
+        ['same', 'same']
+    """
+    if isinstance(value, NonTensorData):
+        value = value.data
+    elif hasattr(value, "tolist"):
+        value = value.tolist()
+
+    def flat(item):
+        if isinstance(item, (list, tuple)):
+            return [s for part in item for s in flat(part)]
+        return [item]
+
+    strings = flat(value)
+    if len(strings) == 1 and count != 1:
+        strings = strings * count
+    if len(strings) != count:
+        raise ValueError(f"{key!r} ({what}) holds {len(strings)} strings for a batch of {count} rows.")
+    for item in strings:
+        if not isinstance(item, str):
+            raise TypeError(f"{key!r} ({what}) must hold strings, got {type(item).__name__}: {item!r}.")
+    return strings
+
+
+class PromptTransform(Transform):
+    """Write the ``("prompt", ...)`` keys of a scheme: a replay-buffer (or env) transform.
+
+    Reads the instruction, the caption and the target action tokens of every
+    row of a batch of any shape ``*B`` and writes the left-padded prompts of
+    :meth:`PromptBuilder.build_batch`: ``input_ids``, ``attention_mask``,
+    ``labels``, ``label_mask``, ``segment_ids`` (``[*B, L]``) and
+    ``truncated_tokens`` (``[*B, 1]``). This is how training data reaches a
+    teacher-forced policy pass and :class:`~talker_rl.objectives.MaskedBCLoss`;
+    appended to :func:`talker_rl.data.make_sft_buffer`, prompts are built on
+    every sample.
+
+    Args:
+        builder (PromptBuilder): the policy's builder (``policy.prompt_builder``).
+
+    Keyword Args:
+        scheme (str): one of :data:`SCHEMES` (decides ``label_mask``).
+        instruction_key (NestedKey): defaults to ``schema.INSTRUCTION_KEY``.
+        caption_key (NestedKey, optional): defaults to ``schema.CAPTION_KEY``;
+            ``None`` builds every prompt with an empty caption (plain VLA).
+            A row without the key raises (write ``""`` where nothing is injected).
+        action_tokens_key (NestedKey): target bins ``[*B, H, A]``; when the key is
+            absent, the action positions are unsupervised. Defaults to
+            ``schema.ACTION_TOKENS_KEY``.
+        require_tags (bool): refuse captions without ``<spatial>`` tags. Defaults to ``True``.
+
+    Raises:
+        ValueError: for an unknown scheme.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import NonTensorStack, TensorDict
+        >>> from talker_rl.modules import load_default_tokenizer
+        >>> builder = PromptBuilder(load_default_tokenizer(), num_image_tokens=2, chunk_size=1, action_dim=2,
+        ...                         use_state=False)
+        >>> td = TensorDict({"language_instruction": NonTensorStack("lift the cube", "open it"),
+        ...                  "caption": NonTensorStack("<spatial>cube at (3,4)</spatial>", ""),
+        ...                  "vla_action": {"tokens": torch.tensor([[[1, 2]], [[3, 4]]])}}, batch_size=[2])
+        >>> td = PromptTransform(builder, scheme="inject-action-only")(td)
+        >>> td["prompt", "labels"][:, -2:].tolist()
+        [[1, 2], [3, 4]]
+        >>> td["prompt", "label_mask"].sum(-1).tolist()  # separator + 2 action tokens per row
+        [3, 3]
+    """
+
+    def __init__(
+        self,
+        builder: PromptBuilder,
+        *,
+        scheme: Scheme,
+        instruction_key: NestedKey = schema.INSTRUCTION_KEY,
+        caption_key: NestedKey | None = schema.CAPTION_KEY,
+        action_tokens_key: NestedKey = schema.ACTION_TOKENS_KEY,
+        require_tags: bool = True,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.builder = builder
+        self.scheme = check_scheme(scheme)
+        self.instruction_key = instruction_key
+        self.caption_key = caption_key
+        self.action_tokens_key = action_tokens_key
+        self.require_tags = bool(require_tags)
+
+    def _require(self, tensordict: TensorDictBase, key: NestedKey, hint: str):
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"{type(self).__name__}: key {key!r} is missing. {hint}")
+        return value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch_shape = tensordict.batch_size
+        count = int(batch_shape.numel())
+        instructions = string_list(
+            self._require(tensordict, self.instruction_key, "Add the task instruction (or pass instruction_key=...)."),
+            count, key=self.instruction_key, what="instruction",
+        )
+        if self.caption_key is None:
+            captions = [""] * count
+        else:
+            captions = string_list(
+                self._require(
+                    tensordict, self.caption_key,
+                    "Annotate the demos (talker_rl.data.annotate_demos), write '' where nothing is injected, "
+                    "or pass caption_key=None for a plain VLA.",
+                ),
+                count, key=self.caption_key, what="caption",
+            )
+        tokens = tensordict.get(self.action_tokens_key, None)
+        if tokens is not None:
+            tokens = tokens.reshape(count, *tokens.shape[len(batch_shape):])
+        prompts = self.builder.build_batch(
+            instructions, captions, tokens, scheme=self.scheme, require_tags=self.require_tags
+        )
+        tensordict.update(prompts.reshape(batch_shape) if len(batch_shape) != 1 else prompts)
+        return tensordict
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict

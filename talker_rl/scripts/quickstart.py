@@ -7,16 +7,16 @@ the same command left there:
 1. **collect**: ``--demos`` scripted-expert episodes of ``--env``
    (:func:`talker_rl.scripts.collect.collect`) -> ``<out>/demos``.
 2. **annotate**: the evidence pipeline (simulator oracles, keyframe gate)
-   and the caption renderer on every demo step (:func:`annotate_demos`)
+   and the caption renderer on every demo step (:func:`talker_rl.data.annotate_demos`)
    -> ``<out>/demos-annotated`` (the same episodes with ``"caption"``) and
    its ``annotation.json``, plus the data-engine statistics.
 3. **train-sft**: two policies of the same size and steps
-   (:func:`talker_rl.scripts.train_sft.run`): *BC* on the plain demos (empty
-   captions) -> ``<out>/bc``, and *In-Context* on the annotated demos
+   (:func:`talker_rl.scripts.train_sft.run`): *BC* on the plain demos
+   (``--evidence none``: empty captions) -> ``<out>/bc``, and *In-Context* on the annotated demos
    (scheme ``inject-action-only``) -> ``<out>/in-context``; with
    ``--gen-cot`` also *Gen-CoT* (scheme ``generate``) -> ``<out>/gen-cot``.
 4. **eval**: each policy on ``--eval-episodes`` seeded episodes in the same
-   harness (:func:`talker_rl.scripts.evaluate.evaluate`), one overlay video
+   harness (:func:`talker_rl.evaluation.evaluate`), one overlay video
    of the In-Context policy.
 5. **report**: ``<out>/report.md``: the result table (success rate with its
    95 % Wilson interval, steps, tool calls, decision latency), the overlay
@@ -34,14 +34,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from talker_rl.envs._registry import DEFAULT_ENV
 
-__all__ = ["QuickstartConfig", "annotate_demos", "format_report", "run", "add_arguments"]
+__all__ = ["QuickstartConfig", "format_report", "run", "add_arguments"]
 
 _TINY_MODEL = {"hidden_size": 32, "num_layers": 1, "num_heads": 2, "image_patch_size": 4, "image_grid_size": 2}
 
@@ -98,73 +97,6 @@ class QuickstartConfig:
             raise ValueError(f"image_size must be >= 16 pixels, got {self.image_size}.")
 
 
-def annotate_demos(source: str | Path, target: str | Path, *, annotation: dict) -> dict:
-    """Write the demos of ``source`` again under ``target`` with one caption per step.
-
-    Each stored episode goes through the evidence pipeline and the caption
-    renderer built by :func:`talker_rl.scripts.evaluate.build_evidence` from
-    ``annotation`` (the same objects the evaluation wraps the env with), and
-    is stored with its ``schema.CAPTION_KEY`` (``""`` on non-keyframes with
-    ``non_keyframe="empty"``). ``annotation`` is recorded in
-    ``<target>/annotation.json``, which is how :func:`~talker_rl.scripts.evaluate.evaluate`
-    finds the evidence configuration of a policy trained on ``target``.
-
-    Args:
-        source: a demo directory written by ``talker-rl collect``.
-        target: the annotated copy (replaced if it exists).
-
-    Keyword Args:
-        annotation (dict): :class:`~talker_rl.scripts.data_engine.DataEngineConfig`
-            fields (``backend``, ``period``, ``cascade``, ``seed``, ``pool_size``, ...).
-
-    Returns:
-        The data-engine statistics (:meth:`DataEngineStats.summary`) plus
-        ``"table"`` (formatted) and ``"examples"`` (three captions).
-
-    Raises:
-        FileNotFoundError: when ``source`` is not a demo directory.
-        ValueError: for an annotation that is not a data-engine config.
-
-    Examples:
-        >>> stats = annotate_demos("demos/robosuite-Lift", "demos/robosuite-Lift-annotated",
-        ...                        annotation={"period": 10})  # doctest: +SKIP
-    """
-    import torch
-    from tensordict import NonTensorStack
-
-    from talker_rl import schema
-    from talker_rl.data import EPISODE_KEY, DemoWriter, iter_episodes, read_manifest
-    from talker_rl.data._engine_stats import DataEngineStats, caption_list, format_table
-    from talker_rl.scripts.evaluate import ANNOTATION_FILE, build_evidence
-
-    manifest = read_manifest(source)
-    annotation = {k: v for k, v in annotation.items() if k not in ("demos", "out")}
-    transforms = build_evidence(annotation)
-    renderer = transforms[-1]
-    target = Path(target)
-    if target.exists():
-        shutil.rmtree(target)
-    writer = DemoWriter(target, env_name=manifest["env"], seed=manifest["seed"])
-    stats = DataEngineStats()
-    examples: list[str] = []
-    for record, episode in zip(manifest["episodes"], iter_episodes(source)):
-        episode = episode.to_tensordict()
-        with torch.no_grad():
-            annotated = transforms(episode.clone())
-        stats.add_episode(annotated, renderer.engine)
-        captions = caption_list(annotated.get(schema.CAPTION_KEY))
-        examples += [c for c in captions if c][: max(0, 3 - len(examples))]
-        stored = episode.exclude(EPISODE_KEY)
-        stored.set(schema.CAPTION_KEY, NonTensorStack(*captions))
-        writer.write_episode(record["index"], stored)
-    writer.consolidate()
-    (target / ANNOTATION_FILE).write_text(json.dumps(annotation, indent=1))
-    stats.record_filter(renderer.engine)
-    summary = stats.summary()
-    summary.update(table=format_table(summary, title=manifest["env"]), examples=examples)
-    return summary
-
-
 def _interval(task: dict) -> str:
     low, high = task["ci95"]
     return f"{100 * task['success_rate']:.0f} % [{100 * low:.0f}, {100 * high:.0f}]"
@@ -185,11 +117,12 @@ def format_report(config: QuickstartConfig, results: dict[str, dict], engine: di
 
     Examples:
         >>> task = {"episodes": 10, "successes": 5, "success_rate": 0.5, "ci95": [0.237, 0.763], "mean_steps": 90.0,
-        ...         "mean_tool_calls": 12.0, "decision_ms": 20.0, "step_ms": 50.0}
+        ...         "mean_decisions": 12.0, "mean_decisions_with_evidence": 3.0, "mean_tool_calls": 12.0,
+        ...         "decision_ms": 20.0, "step_ms": 50.0}
         >>> text = format_report(QuickstartConfig(), {"BC": {"tasks": {"robosuite:Lift": task}}},
         ...                      {"table": "..."}, video=None, seconds={})
         >>> [line for line in text.splitlines() if line.startswith("| BC")]
-        ['| BC | robosuite:Lift | 5/10 | 50 % [24, 76] | 90.0 | 12.0 | 20.0 | 50.0 |']
+        ['| BC | robosuite:Lift | 5/10 | 50 % [24, 76] | 90.0 | 12.0 | 3.0 | 12.0 | 20.0 | 50.0 |']
     """
     lines = [
         "# talker-rl quickstart",
@@ -200,22 +133,25 @@ def format_report(config: QuickstartConfig, results: dict[str, dict], engine: di
         "",
         "## Results",
         "",
-        "| policy | task | successes | success rate [95 % CI] | mean steps | tool calls / episode "
-        "| decision latency (ms) | env step incl. tools (ms) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| policy | task | successes | success rate [95 % CI] | mean steps | decisions / episode "
+        "| decisions with evidence / episode | tool calls / episode | decision latency (ms) "
+        "| env step incl. tools (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, result in results.items():
         for task_name, task in result["tasks"].items():
             lines.append(
                 f"| {label} | {task_name} | {task['successes']}/{task['episodes']} | {_interval(task)} | "
-                f"{task['mean_steps']:.1f} | {task['mean_tool_calls']:.1f} | {task['decision_ms']:.1f} | "
+                f"{task['mean_steps']:.1f} | {task['mean_decisions']:.1f} | "
+                f"{task['mean_decisions_with_evidence']:.1f} | {task['mean_tool_calls']:.1f} | {task['decision_ms']:.1f} | "
                 f"{task['step_ms']:.1f} |"
             )
     lines += [
         "",
         "Success-rate intervals are Wilson score intervals. Decision latency: mean wall time of one policy "
         "forward (one action chunk; Gen-CoT includes writing its evidence). Env step: mean wall time of one "
-        "env step including the evidence tools on keyframes.",
+        "env step including the evidence tools on keyframes. Decisions with evidence: decisions whose prompt "
+        "held a non-empty caption (keyframes fall on decisions, so each keyframe's caption is read once).",
         "",
     ]
     if video:
@@ -248,8 +184,9 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     """
     import torch
 
+    from talker_rl.data import EvidenceConfig, annotate_demos
+    from talker_rl.evaluation import evaluate
     from talker_rl.scripts.collect import CollectConfig, collect
-    from talker_rl.scripts.evaluate import evaluate
     from talker_rl.scripts.train_sft import TrainSFTConfig
     from talker_rl.scripts.train_sft import run as train
 
@@ -269,22 +206,28 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     seconds["collect"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
-    annotation = {"backend": "oracle", "period": config.period, "seed": config.seed, "invalid": "abstain"}
-    engine = annotate_demos(demos, out / "demos-annotated", annotation=annotation)
+    # keyframes on decisions (every chunk_size steps), the period counted in decisions; between
+    # decisions the demos carry the last caption, as a decision's prompt does until the next one
+    annotation = EvidenceConfig(
+        backend="oracle", period=max(1, config.period // config.chunk_size), decision_every=config.chunk_size,
+        non_keyframe="carry", seed=config.seed, invalid="abstain",
+    )
+    engine = annotate_demos(demos, out / "demos-annotated", annotation)
     (out / "data_engine.json").write_text(json.dumps(engine, indent=1, default=str))
     seconds["annotate"] = time.perf_counter() - tick
 
     model = _TINY_MODEL if config.tiny else {"hidden_size": config.hidden_size, "num_layers": config.num_layers,
                                               "num_heads": 2}
-    runs = {"BC": (demos, "inject-action-only", "bc"), "In-Context": (out / "demos-annotated", "inject-action-only", "in-context")}
+    runs = {"BC": (demos, "inject-action-only", "bc", "none"),
+            "In-Context": (out / "demos-annotated", "inject-action-only", "in-context", "demos")}
     if config.gen_cot:
-        runs["Gen-CoT"] = (out / "demos-annotated", "generate", "gen-cot")
+        runs["Gen-CoT"] = (out / "demos-annotated", "generate", "gen-cot", "demos")
     results: dict[str, dict] = {}
     video = None
-    for label, (data, scheme, name) in runs.items():
+    for label, (data, scheme, name, evidence) in runs.items():
         tick = time.perf_counter()
         trained = train(
-            TrainSFTConfig(demos=str(data), scheme=scheme, out=str(out / name), steps=config.steps,
+            TrainSFTConfig(demos=str(data), scheme=scheme, evidence=evidence, out=str(out / name), steps=config.steps,
                            batch_size=config.batch_size, chunk_size=config.chunk_size, seed=config.seed,
                            warmup_steps=min(50, config.steps // 10), checkpoint_every=max(config.steps, 1),
                            keep_checkpoints=1, logger="csv", **model),

@@ -1,8 +1,11 @@
 """``talker-rl train-sft``: in-context post-training of InContextVLA on demonstrations.
 
-Reads top to bottom: the arguments, :func:`load_dataset` (demos -> action
-chunks of ``chunk_size`` steps that never cross an episode, their tokens, the
-captions), then :func:`run`: seed, build the policy and
+Reads top to bottom: the arguments, then :func:`run`: seed, build the
+policy, the SFT dataset (:func:`talker_rl.data.make_sft_buffer`: the demos'
+memory-mapped TorchRL replay buffer, sampled uniformly over every demo step,
+with action chunks of ``chunk_size`` steps that never cross an episode, their
+tokens and the prompts of the scheme built by torchrl transforms on every
+sample; no demo image is loaded into RAM beyond the sampled rows) and
 :class:`~talker_rl.objectives.MaskedBCLoss` for the scheme, resume from the
 latest checkpoint of ``--out`` when there is one, and the training loop in
 plain sight (sample a batch, loss, backward, clip, AdamW step, log,
@@ -13,18 +16,32 @@ Schemes (paper, "Injection vs. Generation under matched evidence"):
     and the action tokens supervised. ``inject-supervise-text`` (b): evidence
     injected and supervised. ``generate`` (a, Gen-CoT): trained like (b), the
     saved policy writes its evidence at inference (``evidence="generate"``).
-Demos without captions (no ``schema.CAPTION_KEY``) train with empty
-captions: plain behaviour cloning.
+Evidence (``--evidence``): ``demos`` (the default) trains on the demos'
+captions and requires annotated demos (``talker-rl data-engine --demos D
+--write-to OUT``): plain demos raise a ``ValueError`` naming the fix, since an
+In-Context scheme on them would silently be plain BC. ``none`` trains plain
+behaviour cloning (every caption empty) on any demos. Every saved policy
+directory holds ``evidence.json`` (:mod:`talker_rl.evaluation`): the kind
+(in-context / bc / gen-cot), the complete evidence configuration of the
+demos' ``annotation.json``, the env and the image size; ``talker-rl eval``
+reads it from the checkpoint.
 
-Resume: every ``--checkpoint-every`` steps ``<out>/checkpoints/step_NNNNNN/``
-receives the policy (safetensors + JSON) and ``trainer_state.pt`` (optimizer,
-the batch sampler's and torch's RNG states; read with ``weights_only=True``).
+Resume: every ``--checkpoint-every`` steps a torchrl
+:class:`~torchrl.checkpoint.Checkpoint` is written by a
+:class:`~torchrl.checkpoint.CheckpointRotation` (``--keep-checkpoints``
+newest kept) to ``<out>/checkpoints/step-NNNNNNNNNNNN/``: the policy
+(``components/*-policy/``: safetensors + JSON + ``evidence.json``, loadable
+by ``talker-rl eval``), the optimizer, the replay buffer's sampler RNG state
+and the global RNG states (Python, NumPy, torch), the step in the manifest's
+metadata.
 Started again with the same arguments, the run continues from the latest
 checkpoint with the same batches, and its weights equal those of an
 uninterrupted run bit for bit.
 
-Metrics (logged every ``--log-every`` steps through a TorchRL logger under
-``<out>/logs``; step = optimizer step):
+Metrics (logged every ``--log-every`` steps through a TorchRL logger,
+``torchrl.record.loggers.get_logger``, under ``<out>/logs``; step = optimizer
+step; with the csv logger and matplotlib installed, ``<out>/logs/curves.png``
+plots them next to the CSV files):
     ``loss_action``: mean cross-entropy of the supervised action tokens and separators.
     ``loss_text``: mean cross-entropy of the evidence tokens, times ``--text-coef`` (schemes a/b).
     ``action_accuracy``: fraction of supervised action tokens predicted exactly (argmax).
@@ -46,11 +63,12 @@ from typing import Literal
 
 import torch
 
-__all__ = ["TrainSFTConfig", "run", "add_arguments", "load_dataset", "latest_checkpoint"]
+from talker_rl.evaluation._checkpoint import CHECKPOINTS_DIR as _CHECKPOINTS
+from talker_rl.evaluation._checkpoint import POLICY_DIR as _POLICY
+from talker_rl.evaluation._checkpoint import latest_checkpoint
 
-_CHECKPOINTS = "checkpoints"
-_TRAINER_STATE = "trainer_state.pt"
-_POLICY = "policy"
+__all__ = ["TrainSFTConfig", "run", "add_arguments", "latest_checkpoint"]
+
 _CONFIG = "train_config.json"
 # Arguments that may change between an interrupted run and its resumption.
 _RESUMABLE = {"steps", "resume", "logger", "log_every", "checkpoint_every", "keep_checkpoints", "threads"}
@@ -61,7 +79,13 @@ class TrainSFTConfig:
     """Arguments of ``talker-rl train-sft``."""
 
     demos: str = ""
-    """demo directory written by `talker-rl collect` (optionally annotated with captions)"""
+    """demo directory: annotated by `talker-rl data-engine --write-to` (or plain, with --evidence none)"""
+    evidence: Literal["demos", "none"] = "demos"
+    """demos: train on the demos' captions (annotated demos required); none: plain BC, empty captions"""
+    augment: Literal["none", "shift"] = "none"
+    """image augmentation of the samples: none, or shift (random shift with replicate padding, DrQ-style)"""
+    augment_pad: int = 4
+    """largest shift in pixels of --augment shift"""
     scheme: Literal["inject-action-only", "inject-supervise-text", "generate"] = "inject-action-only"
     """supervision scheme: (c) inject-action-only, (b) inject-supervise-text, (a) generate (Gen-CoT)"""
     out: str = ""
@@ -114,8 +138,8 @@ class TrainSFTConfig:
     """steps between logged metrics"""
     resume: bool = True
     """continue from the latest checkpoint of --out when there is one"""
-    logger: Literal["csv", "tensorboard", "none"] = "csv"
-    """TorchRL logger (written under <out>/logs)"""
+    logger: Literal["csv", "tensorboard", "wandb", "none"] = "csv"
+    """TorchRL logger (written under <out>/logs; tensorboard / wandb need their extras, wandb runs offline)"""
     threads: int = 0
     """torch intra-op threads (0: leave torch's default)"""
 
@@ -137,6 +161,17 @@ class TrainSFTConfig:
                 f"lr must be > 0 and grad_clip, weight_decay, text_coef >= 0, got lr={self.lr}, "
                 f"grad_clip={self.grad_clip}, weight_decay={self.weight_decay}, text_coef={self.text_coef}."
             )
+        if self.scheme != "inject-action-only" and self.evidence == "none":
+            raise ValueError(
+                f"scheme={self.scheme!r} supervises the evidence text but --evidence none blanks every caption; "
+                "train it on annotated demos with --evidence demos."
+            )
+        if self.evidence not in ("demos", "none"):
+            raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['demos', 'none'].")
+        if self.augment not in ("none", "shift"):
+            raise ValueError(f"Unknown augment {self.augment!r}. Available: ['none', 'shift'].")
+        if self.augment_pad < 0:
+            raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}.")
         if self.action_high <= self.action_low:
             raise ValueError(f"action_high ({self.action_high}) must be > action_low ({self.action_low}).")
         if not self.out:
@@ -144,88 +179,37 @@ class TrainSFTConfig:
             self.out = str(Path("runs") / f"sft-{name}-{self.scheme}-seed{self.seed}")
 
 
-# -- data ---------------------------------------------------------------------------------
-def load_dataset(config: TrainSFTConfig) -> dict:
-    """Every demo step as a training sample: observation, instruction, caption, target chunk.
-
-    Returns:
-        ``{"data": TensorDict [N] (image, state, action tokens, action_is_pad),
-        "instructions": [N] str, "captions": [N] str, "action_dim", "state_dim",
-        "has_captions"}``.
-
-    Raises:
-        FileNotFoundError, RuntimeError: from :func:`talker_rl.data.load_demos`.
-    """
-    from tensordict import TensorDict
-    from torchrl.data.vla import UniformActionTokenizer
-    from torchrl.envs.transforms import ActionChunkTransform
-
+# -- model ----------------------------------------------------------------------------------
+def _demo_facts(demos: str) -> dict:
+    """Action and state sizes, env name and image size of the demos (read from one stored episode)."""
     from talker_rl import schema
-    from talker_rl.data import EPISODE_KEY, load_demos
+    from talker_rl.data import load_episode, read_manifest
 
-    stored = load_demos(config.demos)[:]
-    steps = stored.shape[0]
-    actions = torch.as_tensor(stored.get(schema.ACTION_KEY)).float()
-    episodes = torch.as_tensor(stored.get(EPISODE_KEY))
-    # An episode ends where the next step belongs to another one: chunks stop there.
-    done = torch.ones(steps, 1, dtype=torch.bool)
-    done[:-1, 0] = episodes[1:] != episodes[:-1]
-    chunks = ActionChunkTransform(config.chunk_size)(
-        TensorDict({schema.ACTION_KEY: actions, ("next", "done"): done}, batch_size=[steps])
-    )
-    tokenizer = UniformActionTokenizer(
-        config.num_bins, low=config.action_low, high=config.action_high, action_dim=actions.shape[-1]
-    )
-    data = TensorDict(
-        {
-            schema.IMAGE_KEY: torch.as_tensor(stored.get(schema.IMAGE_KEY)),
-            schema.ACTION_TOKENS_KEY: tokenizer.encode(chunks.get(schema.ACTION_CHUNK_KEY)),
-            schema.ACTION_IS_PAD_KEY: chunks.get(schema.ACTION_IS_PAD_KEY),
-        },
-        batch_size=[steps],
-    )
-    state_dim = None
-    if config.use_state:
-        state = torch.as_tensor(stored.get(schema.STATE_KEY)).float()
-        data.set(schema.STATE_KEY, state)
-        state_dim = state.shape[-1]
-    instructions = list(stored.get(schema.INSTRUCTION_KEY).tolist())
-    has_captions = schema.CAPTION_KEY in stored.keys(include_nested=True)
-    captions = list(stored.get(schema.CAPTION_KEY).tolist()) if has_captions else [""] * steps
+    manifest = read_manifest(demos)
+    if not manifest.get("episodes"):
+        raise ValueError(f"{demos!r} holds no episode; collect demos first.")
+    episode = load_episode(demos, manifest["episodes"][0]["index"])
+    state = episode.get(schema.STATE_KEY, None)
+    image = episode.get(schema.IMAGE_KEY)
     return {
-        "data": data,
-        "instructions": instructions,
-        "captions": captions,
-        "action_dim": actions.shape[-1],
-        "state_dim": state_dim,
-        "has_captions": has_captions,
+        "env": manifest.get("env"),
+        "action_dim": int(episode.get(schema.ACTION_KEY).shape[-1]),
+        "state_dim": None if state is None else int(state.shape[-1]),
+        "image_size": [int(image.shape[-2]), int(image.shape[-1])],
     }
 
 
-def _batch(dataset: dict, indices: torch.Tensor):
-    from tensordict import NonTensorStack
-
-    from talker_rl import schema
-
-    batch = dataset["data"][indices]
-    rows = indices.tolist()
-    batch.set(schema.INSTRUCTION_KEY, NonTensorStack(*[dataset["instructions"][i] for i in rows]))
-    batch.set(schema.CAPTION_KEY, NonTensorStack(*[dataset["captions"][i] for i in rows]))
-    return batch
-
-
-# -- model ----------------------------------------------------------------------------------
-def _build_policy(config: TrainSFTConfig, dataset: dict):
+def _build_policy(config: TrainSFTConfig, facts: dict):
     from talker_rl.modules import InContextVLA
 
     return InContextVLA(
         config.backbone or None,
-        action_dim=dataset["action_dim"],
+        action_dim=facts["action_dim"],
         chunk_size=config.chunk_size,
         num_bins=config.num_bins,
         action_low=config.action_low,
         action_high=config.action_high,
-        state_dim=dataset["state_dim"],
+        state_dim=facts["state_dim"] if config.use_state else None,
         max_length=config.max_length,
         evidence="generate" if config.scheme == "generate" else "inject",
         hidden_size=config.hidden_size,
@@ -246,52 +230,6 @@ def _lr(config: TrainSFTConfig, step: int) -> float:
 
 
 # -- checkpoints ------------------------------------------------------------------------------
-def latest_checkpoint(out: str | Path) -> Path | None:
-    """The newest complete checkpoint directory under ``<out>/checkpoints``, or None."""
-    root = Path(out) / _CHECKPOINTS
-    if not root.is_dir():
-        return None
-    done = sorted(p for p in root.glob("step_*") if p.is_dir() and not p.name.endswith(".partial"))
-    return done[-1] if done else None
-
-
-def _save_checkpoint(out: Path, step: int, policy, optimizer, sampler: torch.Generator, keep: int) -> Path:
-    root = out / _CHECKPOINTS
-    final = root / f"step_{step:08d}"
-    partial = final.with_name(final.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    policy.save_pretrained(partial / _POLICY)
-    torch.save(
-        {
-            "step": step,
-            "optimizer": optimizer.state_dict(),
-            "sampler_rng": sampler.get_state(),
-            "torch_rng": torch.get_rng_state(),
-        },
-        partial / _TRAINER_STATE,
-    )
-    if final.exists():
-        shutil.rmtree(final)
-    partial.rename(final)
-    if keep:
-        for old in sorted(p for p in root.glob("step_*") if not p.name.endswith(".partial"))[:-keep]:
-            shutil.rmtree(old)
-    return final
-
-
-def _load_checkpoint(path: Path, policy, optimizer, sampler: torch.Generator) -> int:
-    from safetensors.torch import load_model
-
-    load_model(policy, str(path / _POLICY / "model.safetensors"), strict=True)
-    state = torch.load(path / _TRAINER_STATE, weights_only=True)
-    optimizer.load_state_dict(state["optimizer"])
-    sampler.set_state(state["sampler_rng"])
-    torch.set_rng_state(state["torch_rng"])
-    return int(state["step"])
-
-
 def _check_resumable(out: Path, config: TrainSFTConfig) -> None:
     path = out / _CONFIG
     current = {k: v for k, v in asdict(config).items() if k not in _RESUMABLE}
@@ -308,39 +246,13 @@ def _check_resumable(out: Path, config: TrainSFTConfig) -> None:
 
 
 def _make_logger(kind: str, out: Path):
+    """A TorchRL logger from ``get_logger`` (``None`` for ``"none"``); wandb runs offline."""
     if kind == "none":
         return None
-    if kind == "tensorboard":
-        from torchrl.record.loggers.tensorboard import TensorboardLogger
+    from torchrl.record.loggers import get_logger
 
-        return TensorboardLogger(exp_name="train_sft", log_dir=str(out / "logs"))
-    from torchrl.record.loggers.csv import CSVLogger
-
-    return CSVLogger(exp_name="train_sft", log_dir=str(out / "logs"))
-
-
-@torch.no_grad()
-def evaluate(policy, loss_fn, dataset: dict, *, batch_size: int) -> dict:
-    """Loss terms and accuracies over every demo step (teacher-forced, no sampling).
-
-    Returns:
-        ``{"action_accuracy"}`` over the action tokens and ``{"loss_action"}``
-        over the action tokens and separators.
-    """
-    was_training = policy.training
-    policy.eval()
-    steps = dataset["data"].shape[0]
-    correct = actions = nll = supervised = 0.0
-    for start in range(0, steps, batch_size):
-        rows = torch.arange(start, min(start + batch_size, steps))
-        out = loss_fn(_batch(dataset, rows))
-        count = float(out["num_action_tokens"])  # action tokens + one separator per row
-        nll += float(out["loss_action"]) * count
-        supervised += count
-        correct += float(out["action_accuracy"]) * (count - rows.numel())
-        actions += count - rows.numel()
-    policy.train(was_training)
-    return {"action_accuracy": correct / max(actions, 1.0), "loss_action": nll / max(supervised, 1.0)}
+    kwargs = {"wandb_kwargs": {"mode": "offline", "dir": str(out / "logs")}} if kind == "wandb" else {}
+    return get_logger(kind, logger_name=str(out / "logs"), experiment_name="train_sft", **kwargs)
 
 
 # -- the run --------------------------------------------------------------------------------------
@@ -349,15 +261,21 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
 
     Returns:
         ``{"out", "policy", "checkpoint", "start_step", "steps", "metrics",
-        "final_action_accuracy", "has_captions", "seconds"}``; ``metrics`` are
+        "final_action_accuracy", "has_captions", "kind", "curves", "seconds"}``; ``metrics`` are
         those of the last step, ``final_action_accuracy`` the teacher-forced
         action-token accuracy over every demo step at the end.
 
     Raises:
-        ValueError: when ``out`` holds a run with other arguments.
+        FileNotFoundError: when ``demos`` is not a demo directory.
+        ValueError: when ``out`` holds a run with other arguments, the demos
+            have no captions under ``--evidence demos``, or a text scheme is
+            combined with ``--evidence none``.
     """
     from tqdm.auto import tqdm
 
+    from talker_rl.data import RandomShift, make_sft_buffer, read_annotation, teacher_forced_accuracy
+    from talker_rl.evaluation import checkpoint_rotation, save_curves, save_policy, training_checkpoint
+    from talker_rl.modules import PromptTransform
     from talker_rl.objectives import MaskedBCLoss
 
     start_time = time.perf_counter()
@@ -367,19 +285,47 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
     if not config.resume and out.exists():
         shutil.rmtree(out / _CHECKPOINTS, ignore_errors=True)
         (out / _CONFIG).unlink(missing_ok=True)
+    facts = _demo_facts(config.demos)  # raises FileNotFoundError for a missing demo directory
     _check_resumable(out, config)
-    dataset = load_dataset(config)
-    num_samples = dataset["data"].shape[0]
 
     torch.manual_seed(config.seed)
-    policy = _build_policy(config, dataset)
+    policy = _build_policy(config, facts)
+    sampler = torch.Generator().manual_seed(config.seed)
+    dataset = make_sft_buffer(
+        config.demos,
+        chunk_size=config.chunk_size,
+        action_tokenizer=policy.action_tokenizer,
+        batch_size=config.batch_size,
+        generator=sampler,
+        captions=config.evidence,
+        # the shifts draw from the sampler's generator: its saved state resumes both exactly
+        augment=RandomShift(config.augment_pad, generator=sampler) if config.augment == "shift" else None,
+        transforms=[PromptTransform(policy.prompt_builder, scheme=config.scheme)],
+    )
+    annotation = read_annotation(config.demos) if config.evidence == "demos" else None
+    kind = "gen-cot" if config.scheme == "generate" else ("in-context" if config.evidence == "demos" else "bc")
+    record = {
+        "kind": kind,
+        "evidence": None if annotation is None or kind == "gen-cot" else annotation.to_dict(),
+        "env": facts["env"],
+        "image_size": facts["image_size"],
+        "demos": str(config.demos),
+    }
+    if kind == "in-context" and annotation is None:
+        raise ValueError(
+            f"the demos in {config.demos!r} have captions but no annotation.json (the evidence config the "
+            "evaluation must reproduce); annotate them with `talker-rl data-engine --write-to` or "
+            "talker_rl.data.annotate_demos."
+        )
     loss_fn = MaskedBCLoss(policy, scheme=config.scheme, text_coef=config.text_coef)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    sampler = torch.Generator().manual_seed(config.seed)
     start = 0
+    saver = training_checkpoint(policy, optimizer, sampler, record)
+    rotation = checkpoint_rotation(out, config.keep_checkpoints)
     checkpoint = latest_checkpoint(out) if config.resume else None
     if checkpoint is not None:
-        start = _load_checkpoint(checkpoint, policy, optimizer, sampler)
+        saver.load(checkpoint)
+        start = int(saver.manifest(checkpoint)["metadata"]["step"])
     logger = _make_logger(config.logger, out)
     if logger is not None and start == 0:
         logger.log_hparams(asdict(config))
@@ -388,8 +334,7 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
     policy.train()
     bar = tqdm(range(start, config.steps), initial=start, total=config.steps, desc="train-sft", disable=not progress)
     for step in bar:
-        indices = torch.randint(num_samples, (config.batch_size,), generator=sampler)
-        losses = loss_fn(_batch(dataset, indices))
+        losses = loss_fn(dataset.sample())
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -407,15 +352,18 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
                     logger.log_scalar(name, value, step=done)
             bar.set_postfix(loss=f"{float(total.detach()):.3f}", acc=f"{metrics['action_accuracy']:.2f}")
         if done % config.checkpoint_every == 0 or done == config.steps:
-            checkpoint = _save_checkpoint(out, done, policy, optimizer, sampler, config.keep_checkpoints)
+            checkpoint = rotation.save(saver, step=done, metadata={"step": done})
     bar.close()
     final = out / _POLICY
     if final.exists():
         shutil.rmtree(final)
-    policy.save_pretrained(final)
-    evaluation = evaluate(policy, loss_fn, dataset, batch_size=config.batch_size)
+    save_policy(policy, final, record)
+    evaluation = teacher_forced_accuracy(policy, loss_fn, dataset, batch_size=config.batch_size)
+    curves = None
     if logger is not None:
         logger.log_scalar("final_action_accuracy", evaluation["action_accuracy"], step=config.steps)
+        if config.logger == "csv":
+            curves = save_curves(out / "logs")
     return {
         "out": str(out),
         "policy": str(final),
@@ -424,7 +372,9 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
         "steps": config.steps,
         "metrics": metrics,
         "final_action_accuracy": evaluation["action_accuracy"],
-        "has_captions": dataset["has_captions"],
+        "has_captions": dataset.has_captions,
+        "kind": kind,
+        "curves": None if curves is None else str(curves),
         "seconds": time.perf_counter() - start_time,
     }
 

@@ -232,8 +232,13 @@ class GroundingDINODetector(_ZeroShotDetector):
         model: a hub id or a local directory saved with ``save_pretrained``.
 
     Keyword Args:
-        box_threshold: minimum best-token score of a kept box (the
-            reference implementation's default 0.35).
+        box_threshold: minimum best-token score of a kept box. Default 0.25,
+            below the cascade's fallback threshold (0.3 in
+            :class:`~talker_rl.transforms.ToolCascade` and
+            :func:`~talker_rl.transforms.make_evidence_pipeline`): boxes the
+            model keeps but is unsure of (scores in [0.25, 0.3)) reach the
+            VLM fallback. The reference implementation's 0.35 would drop them
+            before the cascade sees them.
         text_threshold: minimum score of the box on its query's tokens (0.25).
         device: torch device.
         dtype: model dtype; ``None`` keeps the checkpoint's.
@@ -259,7 +264,7 @@ class GroundingDINODetector(_ZeroShotDetector):
         self,
         model: str = "IDEA-Research/grounding-dino-tiny",
         *,
-        box_threshold: float = 0.35,
+        box_threshold: float = 0.25,
         text_threshold: float = 0.25,
         device: str = "cpu",
         dtype: Any = None,

@@ -203,7 +203,18 @@ def _split_prepositions(words: list[str]) -> list[tuple[str | None, list[str]]]:
     return segments
 
 
+def _qualifier(prep: str, words: list[str]) -> str | None:
+    """``"at the front"``: a prepositional phrase naming only a place, which can tell
+    apart two objects of the same name ("the bowl at the front", "... in the middle")."""
+    rest = [w for w in words if w not in _DETERMINERS]
+    if rest and all(w in _DIRECTIONS for w in rest):
+        return " ".join([prep, *words])
+    return None
+
+
 def _parse_clause(clause: str):
+    """``(kind, targets, destinations, landmarks, pronoun_destination)`` of one clause,
+    each phrase a ``(phrase, qualifier)`` pair, or None."""
     words = clause.split()
     while words and " ".join(words[:2]) in _POLITE:
         words = words[2:]
@@ -224,21 +235,29 @@ def _parse_clause(clause: str):
     while words and words[0] in ("up", "down", "over", "away", "out", "back") and len(words) > 1:
         words = words[1:]
     segments = _split_prepositions(words)
-    targets = _noun_phrases(segments[0][1])
-    destinations: list[str] = []
-    landmarks: list[str] = []
+    targets = [[p, None] for p in _noun_phrases(segments[0][1])]
+    destinations: list[list] = []
+    landmarks: list[list] = []
+    last = targets[-1] if targets else None
+    pronoun_destination = False
     for prep, seg in segments[1:]:
         phrases = _noun_phrases(seg)
         if not phrases:
+            qualifier = _qualifier(prep, seg)
+            if qualifier is not None and last is not None and last[1] is None:
+                last[1] = qualifier
             continue
+        entries = [[p, None] for p in phrases]
         if kind == "transport" and not destinations and prep not in _LANDMARK_ONLY:
-            destinations.extend(phrases[:1])
-            landmarks.extend(phrases[1:])
+            destinations.extend(entries[:1])
+            landmarks.extend(entries[1:])
+            pronoun_destination = phrases[0] in _PRONOUNS
         else:
-            landmarks.extend(phrases)
+            landmarks.extend(entries)
+        last = entries[-1]
     if not targets and not destinations and not landmarks:
         return None
-    return targets, destinations, landmarks
+    return kind, targets, destinations, landmarks, pronoun_destination
 
 
 @lru_cache(maxsize=4096)
@@ -249,30 +268,44 @@ def _parse(text: str) -> tuple[str, ...]:
             f"parse_instruction: the instruction {text!r} is empty; give a task such as "
             f"'put the white mug on the left plate'."
         )
-    targets: list[str] = []
-    destinations: list[str] = []
-    landmarks: list[str] = []
-    parsed_any = False
-    for clause in _split_clauses(normal):
-        result = _parse_clause(clause)
-        if result is None:
-            continue
-        parsed_any = True
-        clause_targets, clause_destinations, clause_landmarks = result
+    clauses = [c for c in (_parse_clause(clause) for clause in _split_clauses(normal)) if c is not None]
 
-        # a pronoun ("it", "them") refers to an object already listed: drop it
-        clause_targets, clause_destinations, clause_landmarks = (
-            [p.replace("pickandplace", "pick and place") for p in phrases if p not in _PRONOUNS]
-            for phrases in (clause_targets, clause_destinations, clause_landmarks)
-        )
-        targets.extend(clause_targets)
-        destinations.extend(clause_destinations)
-        landmarks.extend(clause_landmarks)
+    def real(entries):
+        return [e for e in entries if e[0] not in _PRONOUNS]
+
+    # "turn on the stove and put the moka pot on it", "open the drawer and put the bowl inside":
+    # the operated object is where a later clause's object goes, not the object manipulated
+    for i, (kind, targets, destinations, landmarks, _) in enumerate(clauses):
+        if kind != "operate" or not real(targets):
+            continue
+        later = next((c for c in clauses[i + 1 :] if c[0] in ("transport", "pick") and real(c[1])), None)
+        if later is None:
+            continue
+        moved = real(targets)
+        targets[:] = []
+        if later[0] == "transport" and not real(later[2]):
+            later[2][:] = moved
+        else:
+            later[3][:0] = moved
+    targets, destinations, landmarks = [], [], []
+    for _, clause_targets, clause_destinations, clause_landmarks, _ in clauses:
+        targets.extend(real(clause_targets))
+        destinations.extend(real(clause_destinations))
+        landmarks.extend(real(clause_landmarks))
+    entries = targets + destinations + landmarks
+    # the same name twice, told apart by place ("the black bowl at the front ... the black
+    # bowl in the middle"): keep the place in the query
+    qualifiers: dict[str, set] = {}
+    for phrase, qualifier in entries:
+        qualifiers.setdefault(phrase, set()).add(qualifier)
     ordered: list[str] = []
-    for phrase in targets + destinations + landmarks:
-        if phrase not in ordered and phrase not in _PRONOUNS:
+    for phrase, qualifier in entries:
+        if qualifier is not None and len(qualifiers[phrase]) > 1:
+            phrase = f"{phrase} {qualifier}"
+        phrase = phrase.replace("pickandplace", "pick and place")
+        if phrase not in ordered:
             ordered.append(phrase)
-    if not parsed_any or not ordered:
+    if not clauses or not ordered:
         raise ValueError(
             f"parse_instruction: found no object in the instruction {text!r}: it needs a verb "
             f"phrase with an object, e.g. 'pick up the red cube' or 'put the bowl on the plate'."
@@ -285,7 +318,11 @@ def parse_instruction(text: str) -> list[str]:
 
     Target(s) first, then destination(s), then landmarks, each with its
     modifiers and without articles; duplicates are removed (first mention
-    wins). See the module docstring for the grammar.
+    wins). The object operated on in an earlier clause is where a later
+    clause's object goes ("turn on the stove and put the moka pot on it":
+    target "moka pot", destination "stove"). A name mentioned twice with
+    different places keeps the place ("black bowl at the front", "black bowl
+    in the middle"). See the module docstring for the grammar.
 
     Args:
         text: the instruction (any case and punctuation).
@@ -305,6 +342,10 @@ def parse_instruction(text: str) -> list[str]:
         ['black bowl', 'plate', 'cookie box']
         >>> parse_instruction("open the top drawer of the cabinet")
         ['top drawer', 'cabinet']
+        >>> parse_instruction("turn on the stove and put the moka pot on it")
+        ['moka pot', 'stove']
+        >>> parse_instruction("pick up the black bowl at the front and place it on the black bowl in the middle")
+        ['black bowl at the front', 'black bowl in the middle']
     """
     if not isinstance(text, str):
         raise TypeError(f"parse_instruction: text must be a str, got {type(text).__name__}.")

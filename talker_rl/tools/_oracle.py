@@ -14,7 +14,10 @@ from typing import Any, Literal
 
 import numpy as np
 
+from talker_rl.tools._instructions import _DETERMINERS, _DIRECTIONS
 from talker_rl.tools._types import Detection, LocatorAnswer
+
+_PLACE_PREPOSITIONS = {"at", "in", "on", "to", "near", "by"}
 
 __all__ = [
     "SimDepth",
@@ -79,9 +82,18 @@ def match_objects(query: str, names: Sequence[str]) -> list[int]:
         [0, 1]
         >>> match_objects("red cube", ["green cube"])
         []
+        >>> match_objects("black bowl at the front", ["black bowl", "black bowl", "plate"])
+        [0, 1]
     """
     articles = {"the", "a", "an", "its", "their", "both"}
-    q_words = [_singular(w) for w in _words(query) if w not in articles]
+    words = _words(query)
+    # a place qualifier ("black bowl at the front") tells instances apart, it names no object
+    for i, word in enumerate(words):
+        rest = [w for w in words[i + 1 :] if w not in _DETERMINERS]
+        if i and word in _PLACE_PREPOSITIONS and rest and all(w in _DIRECTIONS for w in rest):
+            words = words[:i]
+            break
+    q_words = [_singular(w) for w in words if w not in articles]
     if not q_words:
         return []
     keyed = [[_singular(w) for w in _words(n) if w not in articles] for n in names]
@@ -217,14 +229,17 @@ class SegmentationOracle:
 
     * ``uv``: the centroid (mean column, mean row) of its mask pixels;
     * ``box``: the mask's pixel bounding box;
-    * ``score``: its visible fraction, ``area / full_area``, where ``area`` is
+    * ``score``: its visible fraction. With ``full_areas`` (the apparent
+      areas of the unoccluded objects) it is ``area / full_area``, ``area``
       the mask's *apparent metric area* ``pixels * z**2 / (fx * fy)`` (``z``
       the camera depth of the object's position: invariant to distance and
-      resolution) and ``full_area`` the largest apparent area seen for that
-      object name so far (or given in ``full_areas``). This render-free
-      estimate is exact for a rigid object once it has been seen unoccluded,
-      and reads 1 the first time an object is seen; give ``full_areas``
-      where that matters.
+      resolution). Otherwise it is estimated from the frame alone:
+      ``pixels / (pixels + occluders)``, where the occluders are the pixels of
+      other instances in a window around the mask (its bounding box grown by
+      half its larger side) that are nearer to the camera than the object's
+      median depth (every other instance when the context has no depth).
+      The oracle keeps no state between calls, so the score of a frame never
+      depends on the frames seen before (replay-buffer rows, branches).
 
     An object seen with a score below ``min_visible`` (occluded) or not seen
     at all gives no detection: the oracle abstains, honestly, rather than
@@ -267,7 +282,6 @@ class SegmentationOracle:
         self.min_visible = float(min_visible)
         self.full_areas = dict(full_areas or {})
         self.on_unknown = on_unknown
-        self._max_area: dict[str, float] = {}
 
     def _apparent_area(self, pixels: int, index: int, context: Mapping[str, Any]) -> float:
         pos, intrinsics, extrinsics = (
@@ -284,6 +298,23 @@ class SegmentationOracle:
         if z <= 0:
             return float(pixels)
         return pixels * z * z / (intrinsics[0, 0] * intrinsics[1, 1])
+
+    @staticmethod
+    def _visible_fraction(seg: np.ndarray, rows, cols, instance: int, context: Mapping[str, Any]) -> float:
+        r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+        pad = -(-max(r1 - r0 + 1, c1 - c0 + 1) // 2)
+        window = (slice(max(0, r0 - pad), r1 + pad + 1), slice(max(0, c0 - pad), c1 + pad + 1))
+        patch = seg[window]
+        occluders = (patch >= 0) & (patch != instance)
+        depth = context.get("depth") if context is not None else None
+        if depth is not None:
+            depth = np.asarray(depth, dtype=np.float64)
+            depth = depth[0] if depth.ndim == 3 else depth
+            if depth.shape == seg.shape:
+                own = float(np.median(depth[rows, cols]))
+                occluders &= depth[window] < own
+        pixels = int(rows.size)
+        return pixels / (pixels + int(occluders.sum()))
 
     def __call__(
         self,
@@ -312,13 +343,12 @@ class SegmentationOracle:
                 rows, cols = np.nonzero(seg == ids[index])
                 if rows.size == 0:
                     continue
-                area = self._apparent_area(int(rows.size), index, context)
-                name = names[index]
-                full = self.full_areas.get(name)
-                if full is None:
-                    full = max(self._max_area.get(name, 0.0), area)
-                    self._max_area[name] = full
-                score = float(min(1.0, area / full)) if full > 0 else 0.0
+                full = self.full_areas.get(names[index])
+                if full is not None:
+                    area = self._apparent_area(int(rows.size), index, context)
+                    score = float(min(1.0, area / full)) if full > 0 else 0.0
+                else:
+                    score = self._visible_fraction(seg, rows, cols, ids[index], context)
                 if score < self.min_visible:
                     continue
                 found.append(
@@ -349,9 +379,17 @@ class ScriptedVLM:
 
     An unknown object, or one behind the camera / outside the image (or
     without mask pixels with ``"mask"``) is an abstention whose ``raw_text``
-    says why. ``raw_text`` otherwise holds the JSON a real model would answer
-    to the paper's locator prompt. Answers are reproducible for a given seed
-    and call sequence.
+    says why. With ``occlusion_aware`` it also abstains when the target is
+    hidden: fewer than ``min_visible_px`` of its pixels in the segmentation,
+    as a real VLM cannot point at what it does not see. ``raw_text`` otherwise
+    holds the JSON a real model would answer to the paper's locator prompt.
+
+    Randomness: when the context carries ``"seed"`` (as
+    :class:`~talker_rl.transforms.VLMLocator` passes, derived from the
+    episode seed, step and slot) the answer is a function of ``(seed,
+    context seed)`` alone, so it is reproducible per call in any order;
+    without it the draws come from the instance's generator (reproducible for
+    a seed and call sequence).
 
     Keyword Args:
         noise_px (float): standard deviation of the pixel noise. Default 0.
@@ -360,12 +398,17 @@ class ScriptedVLM:
         description_confidence (float): of qualitative answers. Default 0.5.
         position (Literal["projection", "mask"]): where the truth comes from.
             Default ``"projection"``.
+        occlusion_aware (bool): abstain on hidden targets (needs the
+            segmentation and object ids in the context). Default False.
+        min_visible_px (int): visible pixels below which a target is hidden.
+            Default 4.
         seed (int | None): generator seed. Default 0.
 
     Raises:
-        ValueError: for a negative ``noise_px`` or probabilities / confidences
-            outside ``[0, 1]``.
-        KeyError: when the context lacks what ``position`` needs.
+        ValueError: for a negative ``noise_px`` or ``min_visible_px``, or
+            probabilities / confidences outside ``[0, 1]``.
+        KeyError: when the context lacks what ``position`` or
+            ``occlusion_aware`` needs.
 
     Examples:
         >>> import numpy as np
@@ -385,10 +428,14 @@ class ScriptedVLM:
         confidence: float = 0.8,
         description_confidence: float = 0.5,
         position: Literal["projection", "mask"] = "projection",
+        occlusion_aware: bool = False,
+        min_visible_px: int = 4,
         seed: int | None = 0,
     ) -> None:
         if float(noise_px) < 0:
             raise ValueError(f"noise_px must be >= 0, got {noise_px}.")
+        if int(min_visible_px) < 0:
+            raise ValueError(f"min_visible_px must be >= 0, got {min_visible_px}.")
         for name, value in (
             ("describe_prob", describe_prob),
             ("confidence", confidence),
@@ -403,8 +450,16 @@ class ScriptedVLM:
         self.confidence = float(confidence)
         self.description_confidence = float(description_confidence)
         self.position = position
+        self.occlusion_aware = bool(occlusion_aware)
+        self.min_visible_px = int(min_visible_px)
         self.seed = seed
         self._rng = np.random.default_rng(seed)
+
+    def _visible_pixels(self, index: int, context: Mapping[str, Any]) -> int:
+        seg, ids = _require_context("ScriptedVLM (occlusion_aware)", context, "segmentation", "object_ids")
+        seg = np.asarray(seg)
+        seg = seg[0] if seg.ndim == 3 else seg
+        return int(np.count_nonzero(seg == int(np.asarray(ids).reshape(-1)[index])))
 
     def _truth(self, index: int, context: Mapping[str, Any]) -> tuple[float, float] | None:
         if self.position == "mask":
@@ -442,14 +497,19 @@ class ScriptedVLM:
         if not inside:
             text = json.dumps({"description": f"{query} not visible", "confidence": 0.0})
             return LocatorAnswer(raw_text=text)
-        if self._rng.random() < self.describe_prob:
+        if self.occlusion_aware and self._visible_pixels(matches[0], context) < self.min_visible_px:
+            text = json.dumps({"description": f"{query} is hidden", "confidence": 0.0})
+            return LocatorAnswer(raw_text=text)
+        call_seed = None if context is None else context.get("seed")
+        rng = self._rng if call_seed is None else np.random.default_rng([int(self.seed or 0), int(call_seed)])
+        if rng.random() < self.describe_prob:
             description = describe_position(truth[0], truth[1], width, height)
             confidence = self.description_confidence
             text = json.dumps({"description": description, "confidence": confidence})
             return LocatorAnswer(description=description, confidence=confidence, raw_text=text)
         u, v = truth
         if self.noise_px > 0:
-            du, dv = self._rng.normal(0.0, self.noise_px, size=2)
+            du, dv = rng.normal(0.0, self.noise_px, size=2)
             u = float(np.clip(u + du, 0.0, width - 1.0))
             v = float(np.clip(v + dv, 0.0, height - 1.0))
         text = json.dumps({"x": int(round(u)), "y": int(round(v)), "confidence": self.confidence})

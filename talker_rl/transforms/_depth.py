@@ -11,7 +11,7 @@ from torchrl.data import Composite
 
 from talker_rl import schema
 from talker_rl.tools._types import DepthBackend
-from talker_rl.transforms._gating import (
+from talker_rl.transforms._base import (
     _check_image,
     _context_row,
     _DerivedEvidenceTransform,
@@ -22,7 +22,7 @@ from talker_rl.transforms._gating import (
     _set_spec,
     _spec_shape,
 )
-from talker_rl.transforms._keys import DEPTH_MAP_KEY, TOOL_NAMES
+from talker_rl.schema import DEPTH_MAP_KEY, TOOL_NAMES
 
 __all__ = ["DepthEstimation", "DepthSampling"]
 
@@ -61,6 +61,9 @@ class DepthEstimation(_KeyframeToolTransform):
             context for oracle backends (read when present).
         out_key (NestedKey): the map. Default ``("evidence", "depth_map")``.
         keyframe_key (NestedKey): keyframe flag to obey. Default ``schema.KEYFRAME_KEY``.
+        tool_calls_key (NestedKey): the per-tool call counters.
+        time_dim (int | None), traj_key (NestedKey | None): ``forward``'s time
+            mode (see :class:`~talker_rl.transforms.GripperProjection`).
 
     Raises:
         TypeError: when the image is not uint8, or the backend is not callable.
@@ -94,6 +97,8 @@ class DepthEstimation(_KeyframeToolTransform):
         out_key: NestedKey = DEPTH_MAP_KEY,
         keyframe_key: NestedKey = schema.KEYFRAME_KEY,
         tool_calls_key: NestedKey = schema.TOOL_CALLS_KEY,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         if not callable(backend):
             raise TypeError(
@@ -105,6 +110,8 @@ class DepthEstimation(_KeyframeToolTransform):
             out_keys=[out_key],
             keyframe_key=keyframe_key,
             tool_calls_key=tool_calls_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         self.backend = backend
         self.image_key = image_key
@@ -221,7 +228,10 @@ class DepthSampling(_DerivedEvidenceTransform):
     evidence changes between keyframes).
 
     Either of the two point sets can be switched off by passing its uv key as
-    ``None``.
+    ``None``. Row-wise: on stored data every row is computed from its own
+    evidence, so every forward mode (rows alone, along time) gives the same
+    values; in an env a step without keyframe copies the previous outputs from
+    the step's input.
 
     Keyword Args:
         radius (int): patch radius in pixels. Default 1 (3 x 3: a small gripper

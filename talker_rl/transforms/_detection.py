@@ -12,7 +12,9 @@ from torchrl.envs.transforms import Compose
 
 from talker_rl import schema
 from talker_rl.tools._types import DetectorBackend, LocatorAnswer, LocatorBackend
-from talker_rl.transforms._gating import (
+from talker_rl.transforms._base import (
+    mix_seed,
+    _row_seeds,
     _check_image,
     _context_row,
     _flat_strings,
@@ -22,7 +24,7 @@ from talker_rl.transforms._gating import (
     _rows,
     _spec_shape,
 )
-from talker_rl.transforms._keys import (
+from talker_rl.schema import (
     LOCATOR_TEXT_KEY,
     OBJECT_DESCRIPTIONS_KEY,
     OBJECT_QUERIES_KEY,
@@ -75,11 +77,18 @@ class _ObjectTool(_KeyframeToolTransform):
         context_keys: dict,
         keyframe_key: NestedKey,
         tool_calls_key: NestedKey,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         if max_objects is not None and int(max_objects) < 1:
             raise ValueError(f"max_objects must be >= 1 or None, got {max_objects}.")
         super().__init__(
-            in_keys=in_keys, out_keys=out_keys, keyframe_key=keyframe_key, tool_calls_key=tool_calls_key
+            in_keys=in_keys,
+            out_keys=out_keys,
+            keyframe_key=keyframe_key,
+            tool_calls_key=tool_calls_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         self.max_objects = None if max_objects is None else int(max_objects)
         self.image_key = image_key
@@ -92,6 +101,8 @@ class _ObjectTool(_KeyframeToolTransform):
 
     def _num_slots(self, td: TensorDictBase) -> int:
         queries = _require(self, td, self.queries_key, "queries_key")
+        if self.max_objects is not None:
+            return self.max_objects  # the strings need not be read
         rows = _flat_strings(queries, td.batch_size)
         width = len(rows[0]) if rows else 0
         return self.max_objects if self.max_objects is not None else width
@@ -158,6 +169,9 @@ class ObjectDetection(_ObjectTool):
         object_pos_key, intrinsics_key, extrinsics_key (NestedKey): context
             passed to the backend when present.
         keyframe_key (NestedKey): keyframe flag to obey.
+        tool_calls_key (NestedKey): the per-tool call counters.
+        time_dim (int | None), traj_key (NestedKey | None): ``forward``'s time
+            mode (see :class:`~talker_rl.transforms.GripperProjection`).
 
     Raises:
         TypeError: for a non-callable backend or a non-uint8 image.
@@ -208,6 +222,8 @@ class ObjectDetection(_ObjectTool):
         extrinsics_key: NestedKey = schema.EXTRINSICS_KEY,
         keyframe_key: NestedKey = schema.KEYFRAME_KEY,
         tool_calls_key: NestedKey = schema.TOOL_CALLS_KEY,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         if not callable(backend):
             raise TypeError(
@@ -232,6 +248,8 @@ class ObjectDetection(_ObjectTool):
             ),
             keyframe_key=keyframe_key,
             tool_calls_key=tool_calls_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         self.backend = backend
         self.max_matches = int(max_matches)
@@ -318,6 +336,11 @@ class VLMLocator(_ObjectTool):
       ``uv`` NaN, score 0, source 0 -- never coordinates.
 
     The raw answer of every asked slot is kept in ``"object_locator_text"``.
+    The backend's context carries ``"seed"``, derived from ``(seed, episode
+    seed, episode step, slot)`` (or the row's image and object positions
+    without an episode seed): a stochastic backend such as
+    :class:`~talker_rl.tools.ScriptedVLM` draws from it, so its answers are
+    reproducible per row, in any batch and order.
     Slots not asked keep the values already in the TensorDict (the
     detector's). Writes ``("evidence", "objects", "uv" | "score" | "source")``
     and the two root string entries ``[*B, K]``. Calls and wall time count
@@ -336,6 +359,11 @@ class VLMLocator(_ObjectTool):
         depth_key, segmentation_key, object_ids_key, object_names_key,
         object_pos_key, intrinsics_key, extrinsics_key (NestedKey): context.
         keyframe_key (NestedKey): keyframe flag to obey.
+        tool_calls_key (NestedKey): the per-tool call counters.
+        seed (int): mixed into the backend's per-call seed. Default 0.
+        episode_seed_key, episode_step_key (NestedKey): the seed entries.
+        time_dim (int | None), traj_key (NestedKey | None): ``forward``'s time
+            mode (see :class:`~talker_rl.transforms.GripperProjection`).
 
     Raises:
         TypeError: for a non-callable backend, a backend not returning a
@@ -383,6 +411,11 @@ class VLMLocator(_ObjectTool):
         extrinsics_key: NestedKey = schema.EXTRINSICS_KEY,
         keyframe_key: NestedKey = schema.KEYFRAME_KEY,
         tool_calls_key: NestedKey = schema.TOOL_CALLS_KEY,
+        seed: int = 0,
+        episode_seed_key: NestedKey = schema.EPISODE_SEED_KEY,
+        episode_step_key: NestedKey = schema.EPISODE_STEP_KEY,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         if not callable(backend):
             raise TypeError(
@@ -407,8 +440,12 @@ class VLMLocator(_ObjectTool):
             ),
             keyframe_key=keyframe_key,
             tool_calls_key=tool_calls_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         self.backend = backend
+        self.seed = int(seed)
+        self.episode_seed_key, self.episode_step_key = episode_seed_key, episode_step_key
         self.threshold = None if threshold is None else float(threshold)
         self.descriptions_key = descriptions_key
         self.raw_text_key = raw_text_key
@@ -422,7 +459,8 @@ class VLMLocator(_ObjectTool):
 
     def _fields(self, td: TensorDictBase):
         self._image(td)
-        return self._out(self._num_slots(td))
+        self._k = self._num_slots(td)  # the width of the string outputs, read next
+        return self._out(self._k)
 
     def _spec_fields(self, observation_spec: Composite):
         _spec_shape(self, observation_spec, self.image_key, "image_key")
@@ -435,14 +473,6 @@ class VLMLocator(_ObjectTool):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._k = self._num_slots_spec(observation_spec)
         return super().transform_observation_spec(observation_spec)
-
-    def _gated(self, td: TensorDictBase, reset):
-        self._k = self._num_slots(td)
-        return super()._gated(td, reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        self._k = self._num_slots(tensordict)
-        return super().forward(tensordict)
 
     def _current(self, td: TensorDictBase, rows: torch.Tensor, k: int):
         """The detector's values of the rows (empty when there is no detector before)."""
@@ -469,6 +499,7 @@ class VLMLocator(_ObjectTool):
         height, width = (int(s) for s in self._image(td).shape[-2:])
         out = self._current(td, rows, k)
         n = rows.numel()
+        seeds = None  # drawn only when a slot needs the VLM (the cascade rarely does)
         descriptions = [[""] * k for _ in range(n)]
         texts = [[""] * k for _ in range(n)]
         calls = torch.zeros(n, 1, dtype=torch.int64)
@@ -480,9 +511,16 @@ class VLMLocator(_ObjectTool):
             ]
             if not asked:
                 continue
+            if seeds is None:
+                seeds = _row_seeds(
+                    td, rows, salt=("VLMLocator", self.seed), seed_key=self.episode_seed_key,
+                    step_key=self.episode_step_key, content_keys=(self.image_key, self._context_keys["object_pos"]),
+                )
             image = _image_row(td, self.image_key, row, batch_shape)
             context = _context_row(td, self._context_keys, row, batch_shape)
             for j in asked:
+                # the backend's randomness follows (episode seed, step, slot): see EpisodeSeed
+                context["seed"] = mix_seed(seeds[i], j)
                 start = time.perf_counter()
                 answer = self.backend(image, queries[j], context)
                 seconds[i, 0] += time.perf_counter() - start
@@ -534,7 +572,7 @@ class ToolCascade(Compose):
         max_matches (int): detector matches kept per slot. Default 4.
         detector_dropout (float): probability of dropping the detector's
             output on a keyframe. Default 0.
-        seed (int | None): seed of the dropout. Default 0.
+        seed (int): seed of the dropout and of the VLM's draws. Default 0.
         **kwargs: keys, passed to both :class:`ObjectDetection` and
             :class:`VLMLocator` (``image_key``, ``queries_key``, ``uv_key``, ...).
 
@@ -564,7 +602,7 @@ class ToolCascade(Compose):
         max_objects: int | None = None,
         max_matches: int = 4,
         detector_dropout: float = 0.0,
-        seed: int | None = 0,
+        seed: int = 0,
         **kwargs,
     ) -> None:
         if not 0.0 <= float(threshold) <= 1.0:
@@ -589,11 +627,13 @@ class ToolCascade(Compose):
                 for k, v in {**common, **detector_only}.items()
                 if k in (
                     "uv_key", "score_key", "source_key", "matches_uv_key",
-                    "matches_score_key", "matches_mask_key", "keyframe_key",
+                    "matches_score_key", "matches_mask_key", "keyframe_key", "time_dim", "traj_key",
                 )
             }
             transforms.append(DetectorDropout(detector_dropout, seed=seed, **dropout_keys))
-        transforms.append(VLMLocator(vlm, threshold=threshold, max_objects=max_objects, **common, **vlm_only))
+        transforms.append(
+            VLMLocator(vlm, threshold=threshold, max_objects=max_objects, seed=seed, **common, **vlm_only)
+        )
         super().__init__(*transforms)
         self.threshold = float(threshold)
 

@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite
 
 from talker_rl import schema
-from talker_rl.transforms._gating import (
+from talker_rl.transforms._base import (
     _KeyframeToolTransform,
     _require,
     _rows,
@@ -107,8 +107,9 @@ class GripperProjection(_KeyframeToolTransform):
     the image entry (``image_key``) or, without one, from ``image_size``.
 
     Like every tool transform it runs on keyframes only (``keyframe_key``,
-    written by :class:`KeyframeGate`; every step without a gate) and carries the
-    keyframe's pixel forward, so that the evidence tuple is consistent in time.
+    written by :class:`KeyframeGate`; every step without a gate) and, on the
+    other steps, copies the previous step's pixel from the step's input
+    TensorDict, so that the evidence tuple is consistent in time.
 
     Keyword Args:
         eef_pos_key, intrinsics_key, extrinsics_key (NestedKey): inputs.
@@ -120,6 +121,10 @@ class GripperProjection(_KeyframeToolTransform):
         uv_key, visible_key (NestedKey): outputs. Defaults
             ``schema.GRIPPER_UV_KEY``, ``schema.GRIPPER_VISIBLE_KEY``.
         keyframe_key (NestedKey): keyframe flag to obey. Default ``schema.KEYFRAME_KEY``.
+        time_dim (int | None), traj_key (NestedKey | None): ``forward``'s time
+            mode: by default each row of stored data is computed alone; with a
+            time dim or trajectory ids non-keyframe rows carry the last
+            keyframe of their episode (see :mod:`talker_rl.transforms._base`).
 
     Raises:
         KeyError: when an input is missing (naming the transform and the key).
@@ -147,11 +152,15 @@ class GripperProjection(_KeyframeToolTransform):
         uv_key: NestedKey = schema.GRIPPER_UV_KEY,
         visible_key: NestedKey = schema.GRIPPER_VISIBLE_KEY,
         keyframe_key: NestedKey = schema.KEYFRAME_KEY,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         super().__init__(
             in_keys=[eef_pos_key, intrinsics_key, extrinsics_key],
             out_keys=[uv_key, visible_key],
             keyframe_key=keyframe_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         if isinstance(image_size, int):
             image_size = (image_size, image_size)

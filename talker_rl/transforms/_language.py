@@ -4,22 +4,24 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NonTensorData, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
 from talker_rl.tools._instructions import parse_instruction
-from talker_rl.transforms._gating import (
+from talker_rl.transforms._base import (
     _flat_strings,
+    _get_many,
+    _set_many,
     _leaf_spec,
     _require,
     _set_spec,
     _string_spec,
     _string_stack,
 )
-from talker_rl.transforms._keys import OBJECT_QUERIES_KEY
+from talker_rl.schema import OBJECT_QUERIES_KEY
 
 __all__ = ["InstructionParser"]
 
@@ -35,8 +37,11 @@ class InstructionParser(Transform):
     with the queries of :func:`~talker_rl.tools.parse_instruction` (target
     first, then destination, then landmarks), truncated to ``max_objects``.
     Parsing is cached per distinct text, so running it every step costs a
-    dictionary look-up. The queries are written at the root because torchrl
-    0.14.1's ParallelEnv cannot carry strings inside a sub-tensordict.
+    dictionary look-up (a pure function of the text: no episode state; an env
+    step whose instruction equals the previous step's copies the previous
+    outputs from the step's input). Row-wise on stored data. The queries are
+    written at the root because torchrl 0.14.1's ParallelEnv cannot carry
+    strings inside a sub-tensordict.
 
     Keyword Args:
         max_objects (int): the number of slots ``K``. Default 4.
@@ -123,6 +128,19 @@ class InstructionParser(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # the instruction rarely changes within an episode: then the previous step's
+        # queries and mask are the answer (a pure function of the instruction)
+        before, now = (
+            value.data if isinstance(value, NonTensorData) else value
+            for value in (tensordict.get(self.instruction_key, None), next_tensordict.get(self.instruction_key, None))
+        )
+        if isinstance(before, str) and isinstance(now, str) and before == now:
+            queries, mask = _get_many(tensordict, (self.queries_key, self.mask_key))
+            if queries is not None and isinstance(mask, torch.Tensor) and mask.shape[:-1] == next_tensordict.batch_size:
+                return _set_many(next_tensordict, ((self.queries_key, queries), (self.mask_key, mask)))
+        return self._call(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)

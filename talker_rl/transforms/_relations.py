@@ -7,14 +7,14 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite
 
 from talker_rl import schema
-from talker_rl.transforms._gating import (
+from talker_rl.transforms._base import (
     _DerivedEvidenceTransform,
     _leaf_spec,
     _require,
     _set_spec,
     _spec_shape,
 )
-from talker_rl.transforms._keys import (
+from talker_rl.schema import (
     GRIPPER_OBJECT_DEPTH_DIFF_KEY,
     GRIPPER_OBJECT_OFFSET_KEY,
     GRIPPER_OBJECT_RELATION_KEY,
@@ -97,6 +97,7 @@ class SpatialRelations(_DerivedEvidenceTransform):
     of an object with itself. Pure vectorised tensor work; on env steps where
     no row is a keyframe the last relations are written again (their inputs
     are carried forward unchanged; ``skip_non_keyframes=False`` recomputes).
+    Row-wise on stored data: every forward mode gives the same values.
 
     Keyword Args:
         pixel_dead_zone (float): pixels. Default 5.

@@ -10,11 +10,13 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite
 
 from talker_rl import schema
-from talker_rl.transforms._gating import _KeyframeToolTransform, _require, _rows, _spec_shape
-from talker_rl.transforms._keys import (
-    OBJECTS_MATCHES_MASK_KEY,
-    OBJECTS_MATCHES_SCORE_KEY,
-    OBJECTS_MATCHES_UV_KEY,
+from talker_rl.transforms._base import (
+    _generator,
+    _KeyframeToolTransform,
+    _require,
+    _row_seeds,
+    _rows,
+    _spec_shape,
 )
 
 __all__ = ["CentroidNoise", "DetectorDropout"]
@@ -22,13 +24,13 @@ __all__ = ["CentroidNoise", "DetectorDropout"]
 _NAN = float("nan")
 
 
-def _generator(seed: int | None) -> torch.Generator:
-    generator = torch.Generator()
-    if seed is None:
-        generator.seed()
-    else:
-        generator.manual_seed(int(seed))
-    return generator
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(
+            f"seed must be an int (the draws are functions of it and of the episode seed), "
+            f"got {seed!r}."
+        )
+    return seed
 
 
 class CentroidNoise(_KeyframeToolTransform):
@@ -42,20 +44,30 @@ class CentroidNoise(_KeyframeToolTransform):
     with the noise" that lets the cascade's VLM fallback trigger (place it
     before the :class:`~talker_rl.transforms.VLMLocator` for that). The noisy
     values are carried forward on non-keyframes (noise is drawn once per
-    keyframe, never accumulated). Reproducible: the same seed and call sequence
-    give the same noise.
+    keyframe, never accumulated).
+
+    Seeding: a row's noise is drawn from ``(seed, episode seed, episode
+    step)`` (:class:`~talker_rl.transforms.EpisodeSeed`, so ``env.set_seed``
+    decides it and a replay-buffer row draws what it drew online), or from
+    ``(seed, the row's own uv / score / source)`` when the data has no
+    episode seed. Never from a generator on the instance: the same
+    TensorDict gives the same noise, in any batch and any order.
 
     Args:
         sigma_px (float): standard deviation in pixels.
 
     Keyword Args:
-        seed (int | None): generator seed (None: random). Default 0.
+        seed (int): mixed into every draw. Default 0.
         sources (Sequence[int]): source codes to perturb. Default ``(SOURCE_DETECTOR,)``.
         score_decay_px (float | None): see above. Default None (scores unchanged).
         uv_key, score_key, source_key, image_key, keyframe_key (NestedKey): keys.
+        episode_seed_key, episode_step_key (NestedKey): the seed entries.
+        time_dim (int | None), traj_key (NestedKey | None): forward's time mode
+            (see :mod:`talker_rl.transforms._base`).
 
     Raises:
         ValueError: for a negative ``sigma_px`` or a non-positive ``score_decay_px``.
+        TypeError: for a ``seed`` that is not an int.
         KeyError: when the object keys are missing.
 
     Examples:
@@ -65,17 +77,17 @@ class CentroidNoise(_KeyframeToolTransform):
         >>> td = TensorDict({"evidence": {"objects": {
         ...     "uv": torch.tensor([[10.0, 10.0], [20.0, 20.0]]),
         ...     "score": torch.tensor([0.9, 0.9]), "source": torch.tensor([1, 2])}}})
-        >>> out = CentroidNoise(2.0, seed=0)(td.clone())
-        >>> print(out["evidence", "objects", "uv"])
-        tensor([[13.0820,  9.4131],
-                [20.0000, 20.0000]])
+        >>> a, b = CentroidNoise(2.0, seed=0)(td.clone()), CentroidNoise(2.0, seed=0)(td.clone())
+        >>> print(bool((a["evidence", "objects", "uv"] == b["evidence", "objects", "uv"]).all()),
+        ...       a["evidence", "objects", "uv"][1].tolist())
+        True [20.0, 20.0]
     """
 
     def __init__(
         self,
         sigma_px: float,
         *,
-        seed: int | None = 0,
+        seed: int = 0,
         sources: Sequence[int] = (schema.SOURCE_DETECTOR,),
         score_decay_px: float | None = None,
         uv_key: NestedKey = schema.OBJECTS_UV_KEY,
@@ -83,21 +95,29 @@ class CentroidNoise(_KeyframeToolTransform):
         source_key: NestedKey = schema.OBJECTS_SOURCE_KEY,
         image_key: NestedKey = schema.IMAGE_KEY,
         keyframe_key: NestedKey = schema.KEYFRAME_KEY,
+        episode_seed_key: NestedKey = schema.EPISODE_SEED_KEY,
+        episode_step_key: NestedKey = schema.EPISODE_STEP_KEY,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         if float(sigma_px) < 0:
             raise ValueError(f"sigma_px must be >= 0, got {sigma_px}.")
         if score_decay_px is not None and float(score_decay_px) <= 0:
             raise ValueError(f"score_decay_px must be > 0 or None, got {score_decay_px}.")
         super().__init__(
-            in_keys=[uv_key, score_key, source_key], out_keys=[uv_key, score_key], keyframe_key=keyframe_key
+            in_keys=[uv_key, score_key, source_key],
+            out_keys=[uv_key, score_key],
+            keyframe_key=keyframe_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         self.sigma_px = float(sigma_px)
-        self.seed = seed
+        self.seed = _check_seed(seed)
         self.sources = tuple(int(s) for s in sources)
         self.score_decay_px = None if score_decay_px is None else float(score_decay_px)
         self.uv_key, self.score_key, self.source_key = uv_key, score_key, source_key
         self.image_key = image_key
-        self._generator = _generator(seed)
+        self.episode_seed_key, self.episode_step_key = episode_seed_key, episode_step_key
 
     def _out(self, k: int) -> dict:
         return {
@@ -118,7 +138,11 @@ class CentroidNoise(_KeyframeToolTransform):
         uv = _rows(td, self.uv_key, rows).float().cpu().clone()
         score = _rows(td, self.score_key, rows).float().cpu().clone()
         source = _rows(td, self.source_key, rows).cpu()
-        noise = torch.randn(uv.shape, generator=self._generator) * self.sigma_px
+        seeds = _row_seeds(
+            td, rows, salt=("CentroidNoise", self.seed), seed_key=self.episode_seed_key,
+            step_key=self.episode_step_key, content_keys=(self.uv_key, self.score_key, self.source_key),
+        )
+        noise = torch.stack([torch.randn(uv.shape[1:], generator=_generator(s)) for s in seeds]) * self.sigma_px
         selected = torch.zeros_like(source, dtype=torch.bool)
         for code in self.sources:
             selected |= source == code
@@ -152,14 +176,17 @@ class DetectorDropout(_KeyframeToolTransform):
         p (float): drop probability in ``[0, 1]``.
 
     Keyword Args:
-        seed (int | None): generator seed (None: random). Default 0.
+        seed (int): mixed into every draw. Default 0.
         per (Literal["keyframe", "slot"]): the unit dropped. Default ``"keyframe"``.
         uv_key, score_key, source_key, matches_uv_key, matches_score_key,
         matches_mask_key, keyframe_key (NestedKey): keys (match keys are
             cleared when present).
+        episode_seed_key, episode_step_key (NestedKey): the seed entries.
+        time_dim (int | None), traj_key (NestedKey | None): forward's time mode.
 
     Raises:
         ValueError: for ``p`` outside ``[0, 1]`` or an unknown ``per``.
+        TypeError: for a ``seed`` that is not an int.
         KeyError: when the object keys are missing.
 
     Examples:
@@ -170,24 +197,29 @@ class DetectorDropout(_KeyframeToolTransform):
         ...     "uv": torch.tensor([[10.0, 10.0]]).expand(4, 1, 2).clone(),
         ...     "score": torch.ones(4, 1), "source": torch.ones(4, 1, dtype=torch.long)}}},
         ...     batch_size=[4])
-        >>> out = DetectorDropout(0.5, seed=0)(td)
-        >>> print(out["evidence", "objects", "source"].squeeze(-1).tolist())
-        [0, 1, 0, 0]
+        >>> td["evidence", "objects", "uv"][:, 0, 0] = torch.arange(4.0)  # four different detections
+        >>> print(DetectorDropout(1.0)(td.clone())["evidence", "objects", "source"].squeeze(-1).tolist(),
+        ...       DetectorDropout(0.0)(td.clone())["evidence", "objects", "source"].squeeze(-1).tolist())
+        [0, 0, 0, 0] [1, 1, 1, 1]
     """
 
     def __init__(
         self,
         p: float,
         *,
-        seed: int | None = 0,
+        seed: int = 0,
         per: Literal["keyframe", "slot"] = "keyframe",
         uv_key: NestedKey = schema.OBJECTS_UV_KEY,
         score_key: NestedKey = schema.OBJECTS_SCORE_KEY,
         source_key: NestedKey = schema.OBJECTS_SOURCE_KEY,
-        matches_uv_key: NestedKey = OBJECTS_MATCHES_UV_KEY,
-        matches_score_key: NestedKey = OBJECTS_MATCHES_SCORE_KEY,
-        matches_mask_key: NestedKey = OBJECTS_MATCHES_MASK_KEY,
+        matches_uv_key: NestedKey = schema.OBJECTS_MATCHES_UV_KEY,
+        matches_score_key: NestedKey = schema.OBJECTS_MATCHES_SCORE_KEY,
+        matches_mask_key: NestedKey = schema.OBJECTS_MATCHES_MASK_KEY,
         keyframe_key: NestedKey = schema.KEYFRAME_KEY,
+        episode_seed_key: NestedKey = schema.EPISODE_SEED_KEY,
+        episode_step_key: NestedKey = schema.EPISODE_STEP_KEY,
+        time_dim: int | None = None,
+        traj_key: NestedKey | None = None,
     ) -> None:
         if not 0.0 <= float(p) <= 1.0:
             raise ValueError(f"p must be in [0, 1], got {p}.")
@@ -197,14 +229,15 @@ class DetectorDropout(_KeyframeToolTransform):
             in_keys=[uv_key, score_key, source_key],
             out_keys=[uv_key, score_key, source_key],
             keyframe_key=keyframe_key,
+            time_dim=time_dim,
+            traj_key=traj_key,
         )
         self.p = float(p)
-        self.seed = seed
+        self.seed = _check_seed(seed)
         self.per = per
         self.uv_key, self.score_key, self.source_key = uv_key, score_key, source_key
         self.matches_keys = (matches_uv_key, matches_score_key, matches_mask_key)
-        self._generator = _generator(seed)
-        self._has_matches = False
+        self.episode_seed_key, self.episode_step_key = episode_seed_key, episode_step_key
 
     def _out(self, k: int, m: int | None) -> dict:
         out = {
@@ -240,10 +273,13 @@ class DetectorDropout(_KeyframeToolTransform):
         out = {key: _rows(td, key, rows).to(dtype).cpu().clone() for key, (_, dtype, _) in fields.items()}
         source = out[self.source_key]
         n, k = source.shape
-        if self.per == "keyframe":
-            drop = (torch.rand(n, generator=self._generator) < self.p)[:, None].expand(n, k)
-        else:
-            drop = torch.rand(n, k, generator=self._generator) < self.p
+        seeds = _row_seeds(
+            td, rows, salt=("DetectorDropout", self.seed), seed_key=self.episode_seed_key,
+            step_key=self.episode_step_key, content_keys=(self.uv_key, self.score_key, self.source_key),
+        )
+        width = 1 if self.per == "keyframe" else k
+        draws = torch.stack([torch.rand(width, generator=_generator(s)) for s in seeds])
+        drop = (draws < self.p).expand(n, k)
         drop = drop & (source == schema.SOURCE_DETECTOR)
         for key, (_, dtype, fill) in fields.items():
             value = out[key]

@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDictBase
 
 from talker_rl import schema
-from talker_rl.transforms._keys import OBJECT_QUERIES_KEY
+from talker_rl.schema import OBJECT_QUERIES_KEY
 
 __all__ = [
     "GRIPPER_COLOUR",

@@ -32,7 +32,7 @@ def demos(tmp_path_factory):
 
 
 def expected_keyframes(trajectories, period):
-    gate = KeyframeGate(period=period)
+    gate = KeyframeGate(period=period, time_dim=-1)  # a demo [T] is read along time
     return sum(int(gate(t.clone())["evidence", "keyframe"].sum()) for t in trajectories)
 
 

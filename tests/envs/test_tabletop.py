@@ -366,7 +366,7 @@ def test_missing_site_lists_sites(tiny_mjcf):
 
 
 def test_unknown_task_and_camera(tiny_mjcf):
-    with pytest.raises(ValueError, match=r"Unknown task 'stack'. Available: \['pick-place'\]"):
+    with pytest.raises(ValueError, match=r"Unknown task 'stack'. Available: \['pick-named', 'pick-place', 'stack-named'\]"):
         MJCFTabletopEnv(tiny_mjcf, eef_sites=("tip",), task="stack")
     with pytest.raises(ValueError, match=r"Unknown camera 'top'. Available: \['head', 'front'\]"):
         MJCFTabletopEnv(tiny_mjcf, eef_sites=("tip",), camera="top")

@@ -233,3 +233,30 @@ def test_over_long_caption_is_cut_not_the_actions():
     strict = _policy(max_length=40, truncation="error")
     with pytest.raises(ValueError, match="exceeds the context budget"):
         strict(_td(captions=[long_caption, ""]))
+
+
+def test_logits_only_teacher_forcing_matches_acting():
+    from talker_rl.modules import PromptTransform
+
+    policy = _policy().get_new_version(return_logits=True)
+    td = _td(batch=2)
+    acted = policy(td.clone())
+    td.set(("vla_action", "tokens"), acted["vla_action", "tokens"])
+    prompts = PromptTransform(policy.prompt_builder, scheme="inject-supervise-text")(td.clone())
+    forced = policy(prompts.clone(), logits_only=True)
+    # parallel decoding: the teacher-forced action logits are the acting ones
+    torch.testing.assert_close(forced["vla_action", "logits"], acted["vla_action", "logits"], rtol=1e-5, atol=1e-5)
+    length = prompts["prompt", "input_ids"].shape[-1]
+    assert forced["prompt", "text_logits"].shape == (2, length, len(policy.tokenizer))
+    assert ("vla_action", "tokens") not in forced.exclude(*prompts.keys(True, True)).keys(True, True)
+    # without prompts: the logits of the acting prompt (GRPO's log-probs), no text logits
+    plain = policy(td.exclude("vla_action").clone(), logits_only=True)
+    torch.testing.assert_close(plain["vla_action", "logits"], acted["vla_action", "logits"], rtol=1e-5, atol=1e-5)
+    assert ("prompt", "text_logits") not in plain.keys(True)
+    # a 2-D batch [1, 2]
+    grid = policy(prompts.clone().unsqueeze(0), logits_only=True)
+    assert grid["vla_action", "logits"].shape == (1, 2, 2, 4, 256)
+    mismatched = TensorDict({"observation": prompts["observation"].to_dict(), "prompt": prompts["prompt"][:1].to_dict()},
+                            batch_size=[])
+    with pytest.raises(ValueError, match=r"prompts \(1, \d+\) and images \(2,\) disagree on the batch shape"):
+        policy(mismatched, logits_only=True)

@@ -156,3 +156,30 @@ def test_bad_input(tokenizer, kwargs, error, match):
 def test_batch_size_mismatch(tokenizer):
     with pytest.raises(ValueError, match="2 instructions but 1 captions"):
         _builder(tokenizer).build_batch([INSTRUCTION, INSTRUCTION], [""], scheme="inject-action-only")
+
+
+def test_prompt_transform_matches_build_batch_on_any_batch_shape():
+    from tensordict import NonTensorStack, TensorDict
+
+    from talker_rl.modules import PromptTransform
+
+    builder = PromptBuilder(load_default_tokenizer(), num_image_tokens=2, chunk_size=1, action_dim=2, use_state=False)
+    instructions = ["lift the cube", "open the drawer", "push the mug", "lift it"]
+    captions = ["<spatial>cube at (3,4)</spatial>", "", "", "<spatial>mug at (1,2)</spatial>"]
+    tokens = torch.arange(8).reshape(4, 1, 2)
+    flat = TensorDict({"language_instruction": NonTensorStack(*instructions), "caption": NonTensorStack(*captions),
+                       "vla_action": {"tokens": tokens}}, batch_size=[4])
+    expected = builder.build_batch(instructions, captions, tokens, scheme="inject-supervise-text")
+    transform = PromptTransform(builder, scheme="inject-supervise-text")
+    out = transform(flat.clone())
+    for key in ("input_ids", "labels", "label_mask", "segment_ids", "attention_mask"):
+        assert torch.equal(out["prompt", key], expected["prompt", key]), key
+    grid = transform(flat.clone().reshape(2, 2))  # [2, 2]: the same prompts, row-major
+    assert grid["prompt", "input_ids"].shape[:2] == (2, 2)
+    assert torch.equal(grid["prompt", "input_ids"].reshape(4, -1), expected["prompt", "input_ids"])
+    with pytest.raises(KeyError, match=r"PromptTransform: key 'caption' is missing. Annotate the demos"):
+        transform(flat.exclude("caption"))
+    with pytest.raises(ValueError, match="Unknown scheme 'cot'"):
+        PromptTransform(builder, scheme="cot")
+    assert transform.__class__(builder, scheme="inject-action-only", caption_key=None)(
+        flat.exclude("caption"))["prompt", "segment_ids"].ne(4).all()  # no evidence segment at all

@@ -27,7 +27,7 @@ CAPTION = "<spatial>The gripper is at (12,30), depth 0.71; the red cube is at (4
 def compute() -> dict[str, torch.Tensor]:
     """Outputs of the seeded tiny model on fixed inputs (runs on one thread, CPU, float32)."""
     from talker_rl import schema
-    from talker_rl.modules import InContextVLA
+    from talker_rl.modules import InContextVLA, PromptTransform
     from talker_rl.objectives import MaskedBCLoss
 
     with torch.random.fork_rng(devices=[]):
@@ -47,7 +47,8 @@ def compute() -> dict[str, torch.Tensor]:
             },
             batch_size=[2],
         ).set(schema.CAPTION_KEY, NonTensorStack(CAPTION, ""))
-        loss = MaskedBCLoss(policy, scheme="inject-supervise-text")(td.clone())
+        prompts = PromptTransform(policy.prompt_builder, scheme="inject-supervise-text")(td.clone())
+        loss = MaskedBCLoss(policy, scheme="inject-supervise-text")(prompts)
         (loss["loss_action"] + loss["loss_text"]).backward()
         with torch.no_grad():
             acted = policy(td.exclude("vla_action").clone())

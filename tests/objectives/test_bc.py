@@ -2,11 +2,13 @@
 import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
+from tensordict.nn import TensorDictModule
 from torch.nn import functional as F
 
 from talker_rl import schema
 from talker_rl.modules import (
     LABELS_KEY,
+    PromptTransform,
     SEGMENT_ACTION,
     SEGMENT_EVIDENCE,
     SEGMENT_SEPARATOR,
@@ -16,6 +18,7 @@ from talker_rl.objectives import MaskedBCLoss
 
 CAPTION = "<spatial>The gripper is at (12,30), depth 0.71; the red cube is at (40,52), depth 0.50.</spatial>"
 PROMPT = "prompt"
+TOKENS = ("vla_action", "tokens")
 
 
 def _policy():
@@ -38,7 +41,7 @@ def _data(policy, scheme, *, pad=None):
         },
         batch_size=[3],
     ).set(schema.CAPTION_KEY, NonTensorStack(CAPTION, "", CAPTION.replace("red cube", "mug")))
-    return td.update(policy.build_prompts(td, scheme=scheme))
+    return PromptTransform(policy.prompt_builder, scheme=scheme)(td)
 
 
 def _loss_and_grads(loss_fn, td):
@@ -81,15 +84,15 @@ def test_labels_at_masked_positions_change_nothing(scheme):
 
 
 @pytest.mark.parametrize("scheme", ["inject-action-only", "inject-supervise-text", "generate"])
-def test_changing_an_action_label_changes_loss_and_gradients(scheme):
+def test_changing_an_action_target_changes_loss_and_gradients(scheme):
     policy = _policy()
     loss_fn = MaskedBCLoss(policy, scheme=scheme)
     td = _data(policy, scheme)
     reference = _loss_and_grads(loss_fn, td)
     changed = td.clone()
-    labels = changed.get(LABELS_KEY).clone()
-    labels[0, -1] = (labels[0, -1] + 128) % 256
-    changed.set(LABELS_KEY, labels)
+    tokens = changed.get(TOKENS).clone()
+    tokens[0, -1, -1] = (tokens[0, -1, -1] + 128) % 256
+    changed.set(TOKENS, tokens)
     assert _differs(reference, _loss_and_grads(loss_fn, changed))
 
 
@@ -105,6 +108,12 @@ def test_evidence_labels_matter_only_when_text_is_supervised():
         results[scheme] = (_loss_and_grads(loss_fn, td), _loss_and_grads(loss_fn, changed))
     _assert_same(*results["inject-action-only"])
     assert _differs(*results["inject-supervise-text"])
+    # under (c) evidence labels are never read, even when a (b) prompt marks them supervised
+    loss_c = MaskedBCLoss(policy, scheme="inject-action-only")
+    td_b = _data(policy, "inject-supervise-text")
+    changed = td_b.clone()
+    changed.set(LABELS_KEY, torch.where(td_b[PROMPT, "segment_ids"] == SEGMENT_EVIDENCE, 5, td_b.get(LABELS_KEY)))
+    _assert_same(_loss_and_grads(loss_c, td_b), _loss_and_grads(loss_c, changed))
 
 
 def test_evidence_tokens_still_drive_the_actions_in_scheme_c():
@@ -132,38 +141,143 @@ def test_evidence_tokens_still_drive_the_actions_in_scheme_c():
     assert set(segments[td[PROMPT, "label_mask"]].tolist()) == {SEGMENT_SEPARATOR, SEGMENT_ACTION}
 
 
-def test_equals_a_naive_reference():
-    policy = _policy()
-    loss_fn = MaskedBCLoss(policy, scheme="inject-supervise-text", text_coef=0.5)
-    pad = torch.tensor([[False, False], [False, True], [False, False]])
-    td = _data(policy, "inject-supervise-text", pad=pad)
-    out = loss_fn(td)
+def _reference_terms(policy, td, pad):
+    """Per-sample lists of action (+ separator) and evidence nll terms, computed one by one."""
     prompts = td[PROMPT]
     seq = policy.sequence_outputs(
         td, input_ids=prompts["input_ids"], attention_mask=prompts["attention_mask"], segment_ids=prompts["segment_ids"]
     )
     hidden, action_logits = seq["hidden"], seq["action_logits"]
     tokens = td["vla_action", "tokens"]
-    action_terms, text_terms, hits = [], [], []
+    action_terms, text_terms, hits = [[] for _ in range(3)], [[] for _ in range(3)], []
     for b in range(3):
         for h in range(2):
             if pad[b, h]:
                 continue
             for a in range(3):
                 logits = action_logits[b, h, a]
-                action_terms.append(F.cross_entropy(logits[None], tokens[b, h, a][None]))
+                action_terms[b].append(F.cross_entropy(logits[None], tokens[b, h, a][None]))
                 hits.append(float(logits.argmax() == tokens[b, h, a]))
         for p in range(1, prompts["input_ids"].shape[1]):
             seg = int(prompts["segment_ids"][b, p])
             if seg in (SEGMENT_SEPARATOR, SEGMENT_EVIDENCE):
                 term = F.cross_entropy(policy.text_logits(hidden[b, p - 1])[None], prompts["input_ids"][b, p][None])
-                (action_terms if seg == SEGMENT_SEPARATOR else text_terms).append(term)
-    torch.testing.assert_close(out["loss_action"], torch.stack(action_terms).mean(), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out["loss_text"], 0.5 * torch.stack(text_terms).mean(), rtol=1e-5, atol=1e-6)
+                (action_terms if seg == SEGMENT_SEPARATOR else text_terms)[b].append(term)
+    return action_terms, text_terms, hits
+
+
+PAD = torch.tensor([[False, False], [False, True], [False, False]])
+
+
+def test_equals_a_naive_reference():
+    policy = _policy()
+    loss_fn = MaskedBCLoss(policy, scheme="inject-supervise-text", text_coef=0.5)
+    td = _data(policy, "inject-supervise-text", pad=PAD)
+    out = loss_fn(td)
+    action_terms, text_terms, hits = _reference_terms(policy, td, PAD)
+    flat_action = [t for row in action_terms for t in row]
+    flat_text = [t for row in text_terms for t in row]
+    torch.testing.assert_close(out["loss_action"], torch.stack(flat_action).mean(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_text"], 0.5 * torch.stack(flat_text).mean(), rtol=1e-5, atol=1e-6)
     assert out["num_action_tokens"] == 5 * 3 + 3  # 5 unpadded steps x 3 dims + 3 separators
-    assert out["num_text_tokens"] == len(text_terms)
+    assert out["num_text_tokens"] == len(flat_text)
     torch.testing.assert_close(out["action_accuracy"], torch.tensor(sum(hits) / len(hits)))
     assert not out["action_accuracy"].requires_grad and out["loss_action"].requires_grad
+
+
+@pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
+@pytest.mark.parametrize("normalization", ["group_mean", "sum"])
+def test_reductions_and_eq2_weighting(reduction, normalization):
+    policy = _policy()
+    td = _data(policy, "inject-supervise-text", pad=PAD)
+    out = MaskedBCLoss(policy, scheme="inject-supervise-text", reduction=reduction, normalization=normalization)(td)
+    action_terms, text_terms, _ = _reference_terms(policy, td, PAD)
+    sums = {"action": torch.stack([torch.stack(r).sum() for r in action_terms]),
+            "text": torch.stack([torch.stack(r).sum() if r else torch.zeros(()) for r in text_terms])}
+    counts = {"action": sum(len(r) for r in action_terms), "text": sum(len(r) for r in text_terms)}
+    for group, key in (("action", "loss_action"), ("text", "loss_text")):
+        per_sample = sums[group] if normalization == "sum" else sums[group] * 3 / counts[group]
+        expected = {"none": per_sample, "mean": per_sample.mean(), "sum": per_sample.sum()}[reduction]
+        torch.testing.assert_close(out[key], expected, rtol=1e-5, atol=1e-5)
+    assert out["loss_action"].shape == ((3,) if reduction == "none" else ())
+    if normalization == "group_mean" and reduction == "mean":  # the token mean of the group over the batch
+        torch.testing.assert_close(out["loss_action"], sums["action"].sum() / counts["action"], rtol=1e-5, atol=1e-6)
+
+
+def test_any_batch_shape():
+    policy = _policy()
+    td = _data(policy, "inject-supervise-text", pad=PAD)
+    flat = MaskedBCLoss(policy, scheme="inject-supervise-text", reduction="none")(td)
+    # [3] -> [1, 3]: the same per-sample values in a 2-D batch
+    grid = MaskedBCLoss(policy, scheme="inject-supervise-text", reduction="none")(td.unsqueeze(0))
+    assert grid["loss_action"].shape == (1, 3)
+    torch.testing.assert_close(grid["loss_action"][0], flat["loss_action"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grid["loss_text"][0], flat["loss_text"], rtol=1e-5, atol=1e-6)
+    for key in ("action_accuracy", "num_action_tokens", "num_text_tokens"):
+        torch.testing.assert_close(grid[key], flat[key])
+    # a 2-D batch built from scratch: 2 x 3 rows (the prompts are built on the [2, 3] batch directly)
+    pair = torch.stack([td.exclude(PROMPT), td.exclude(PROMPT)], 0)
+    pair = PromptTransform(policy.prompt_builder, scheme="inject-supervise-text")(pair)
+    out = MaskedBCLoss(policy, scheme="inject-supervise-text")(pair)
+    torch.testing.assert_close(out["loss_action"], MaskedBCLoss(policy, scheme="inject-supervise-text")(td)["loss_action"],
+                               rtol=1e-5, atol=1e-6)
+
+
+class _BagOfTokensPolicy(torch.nn.Module):
+    """A second policy class: bag-of-embeddings over the prompt, no transformer, no images."""
+
+    def __init__(self, vocab=1100, width=16, horizon=2, dim=3, bins=256):
+        super().__init__()
+        self.embed = torch.nn.Embedding(vocab, width)
+        self.action_head = torch.nn.Linear(width, horizon * dim * bins)
+        self.text_head = torch.nn.Linear(width, vocab)
+        self.shape = (horizon, dim, bins)
+
+    def forward(self, input_ids, attention_mask):
+        tokens = self.embed(input_ids) * attention_mask.unsqueeze(-1)
+        pooled = tokens.cumsum(-2)  # causal: position i sees tokens <= i
+        actions = self.action_head(pooled[..., -1, :]).unflatten(-1, self.shape)
+        return actions, self.text_head(pooled)
+
+
+def test_works_for_another_policy_class():
+    torch.manual_seed(0)
+    module = _BagOfTokensPolicy()
+    actor = TensorDictModule(module, in_keys=[(PROMPT, "input_ids"), (PROMPT, "attention_mask")],
+                             out_keys=[("vla_action", "logits"), (PROMPT, "text_logits")])
+    td = _data(_policy(), "inject-supervise-text", pad=PAD)
+    loss_fn = MaskedBCLoss(actor, scheme="inject-supervise-text")
+    assert "actor_network_params" in dict(loss_fn.named_children()) or hasattr(loss_fn, "actor_network_params")
+    out = loss_fn(td)
+    (out["loss_action"] + out["loss_text"]).backward()
+    assert module.action_head.weight.grad is not None and module.text_head.weight.grad.abs().sum() > 0
+    assert out["num_action_tokens"] == 5 * 3 + 3
+    # reference: cross-entropy of the module's own outputs
+    actions, text = module(td[PROMPT, "input_ids"], td[PROMPT, "attention_mask"])
+    keep = ~PAD.unsqueeze(-1).expand(3, 2, 3)
+    tokens = td["vla_action", "tokens"]
+    seg = td[PROMPT, "segment_ids"][:, 1:]
+    sep = seg == SEGMENT_SEPARATOR
+    nll = F.cross_entropy(actions[keep], tokens[keep], reduction="sum") + F.cross_entropy(
+        text[:, :-1][sep], td[PROMPT, "input_ids"][:, 1:][sep], reduction="sum")
+    torch.testing.assert_close(out["loss_action"], nll / (5 * 3 + 3), rtol=1e-5, atol=1e-6)
+    # an action-only policy: no text logits at all
+    action_only = TensorDictModule(lambda ids, mask: module(ids, mask)[0],
+                                   in_keys=[(PROMPT, "input_ids"), (PROMPT, "attention_mask")],
+                                   out_keys=[("vla_action", "logits")])
+    loss_a = MaskedBCLoss(action_only, use_text_logits=False)
+    out_a = loss_a(td)
+    assert out_a["num_action_tokens"] == 5 * 3 and out_a["separator_accuracy"] == 0
+
+
+def test_the_actor_is_functional():
+    policy = _policy()
+    loss_fn = MaskedBCLoss(policy)
+    params = dict(loss_fn.actor_network_params.flatten_keys(".").items())
+    assert {id(p) for p in params.values()} >= {id(p) for p in policy.parameters()}  # the same tensors
+    td = _data(policy, "inject-action-only")
+    loss_fn(td)["loss_action"].backward()
+    assert all(p.grad is not None for p in policy.token_head.parameters())  # gradients reach the policy
 
 
 def test_padded_steps_are_excluded():
@@ -173,22 +287,24 @@ def test_padded_steps_are_excluded():
     td = _data(policy, "inject-action-only", pad=pad)
     reference = _loss_and_grads(loss_fn, td)
     changed = td.clone()
-    labels = changed.get(LABELS_KEY).clone()
-    labels[0, -3:] = 0  # the padded second step of row 0
-    labels[2, -6:] = 0  # row 2 is all padding
-    changed.set(LABELS_KEY, labels)
+    tokens = changed.get(TOKENS).clone()
+    tokens[0, 1] = 0  # the padded second step of row 0
+    tokens[2] = 7  # row 2 is all padding
+    changed.set(TOKENS, tokens)
     _assert_same(reference, _loss_and_grads(loss_fn, changed))
 
 
-def test_loss_builds_missing_prompts_and_accepts_other_keys():
+def test_accepts_other_keys():
     policy = _policy()
     td = _data(policy, "inject-action-only")
-    built = MaskedBCLoss(policy)(td.exclude(PROMPT))
+    reference = MaskedBCLoss(policy)(td)
     renamed = td.clone()
     renamed.rename_key_((PROMPT, "labels"), "my_labels")
+    renamed.rename_key_(TOKENS, "my_targets")
     loss_fn = MaskedBCLoss(policy)
-    loss_fn.set_keys(labels="my_labels")
-    torch.testing.assert_close(loss_fn(renamed)["loss_action"], built["loss_action"], rtol=0, atol=0)
+    loss_fn.set_keys(labels="my_labels", action_target="my_targets")
+    torch.testing.assert_close(loss_fn(renamed)["loss_action"], reference["loss_action"], rtol=0, atol=0)
+    assert "my_labels" in loss_fn.in_keys and "my_targets" in loss_fn.in_keys
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
         loss_fn.set_keys(logits="x")
 
@@ -197,9 +313,13 @@ def test_loss_builds_missing_prompts_and_accepts_other_keys():
     "edit, error, match",
     [
         (lambda td: td.exclude((PROMPT, "label_mask")), KeyError, r"\('prompt', 'label_mask'\) \(label_mask\) is missing"),
-        (lambda td: td.set("action_is_pad", torch.zeros(3, dtype=torch.bool)), ValueError, r"must be shaped \[B, chunk_size\] = \[3, 2\]"),
+        (lambda td: td.exclude((PROMPT, "input_ids")), KeyError, r"must write the text logits.*build them with PromptTransform"),
+        (lambda td: td.exclude(TOKENS), KeyError, r"\('vla_action', 'tokens'\) \(action_target\) is missing"),
+        (lambda td: td.set("action_is_pad", torch.zeros(3, dtype=torch.bool)), ValueError,
+         r"must be shaped \[\*B, chunk_size\] = \[3, 2\]"),
         (lambda td: td.set("action_is_pad", torch.zeros(3, 2, 1, dtype=torch.bool)), ValueError, r"got \(3, 2, 1\)"),
-        (lambda td: td.reshape(1, 3), ValueError, "expects a flat batch"),
+        (lambda td: td.set(TOKENS, torch.zeros(3, 2, 4, dtype=torch.long)), ValueError,
+         r"action logits \(3, 2, 3, 256\) do not match the targets \(3, 2, 4\)"),
     ],
 )
 def test_bad_input(edit, error, match):
@@ -209,13 +329,32 @@ def test_bad_input(edit, error, match):
         MaskedBCLoss(policy)(edit(td))
 
 
-def test_scheme_mismatch_and_options():
+def test_options():
     policy = _policy()
-    td = _data(policy, "inject-supervise-text")
-    with pytest.raises(ValueError, match="supervise evidence tokens but the loss scheme is 'inject-action-only'"):
-        MaskedBCLoss(policy, scheme="inject-action-only")(td)
     with pytest.raises(ValueError, match="Unknown scheme 'cot'"):
         MaskedBCLoss(policy, scheme="cot")
     with pytest.raises(ValueError, match="text_coef must be >= 0"):
         MaskedBCLoss(policy, text_coef=-1)
+    with pytest.raises(ValueError, match=r"Unknown reduction 'avg'. Available: \['none', 'mean', 'sum'\]"):
+        MaskedBCLoss(policy, reduction="avg")
+    with pytest.raises(ValueError, match=r"use_text_logits=False \(an action-only policy\) cannot supervise"):
+        MaskedBCLoss(policy, scheme="generate", use_text_logits=False)
+    with pytest.raises(ValueError, match=r"Unknown normalization 'tokens'"):
+        MaskedBCLoss(policy, normalization="tokens")
     assert "loss_text" not in MaskedBCLoss(policy)(_data(policy, "inject-action-only")).keys()
+
+
+def test_vmap_over_the_batch():
+    """torch.vmap runs the forward (it refuses data-dependent Python branches such as bool(tensor))."""
+    torch.manual_seed(0)
+    module = _BagOfTokensPolicy()
+    actor = TensorDictModule(module, in_keys=[(PROMPT, "input_ids"), (PROMPT, "attention_mask")],
+                             out_keys=[("vla_action", "logits"), (PROMPT, "text_logits")])
+    td = _data(_policy(), "inject-supervise-text", pad=PAD).select(
+        *[(PROMPT, k) for k in ("input_ids", "attention_mask", "labels", "label_mask", "segment_ids")], TOKENS,
+        "action_is_pad")
+    loss_fn = MaskedBCLoss(actor, scheme="inject-supervise-text", reduction="none", normalization="sum")
+    reference = loss_fn(td)
+    mapped = torch.vmap(lambda row: loss_fn(row.unsqueeze(0)).select("loss_action", "loss_text"))(td)
+    for key in ("loss_action", "loss_text"):  # Eq. 2 sums are per sample: the same with or without vmap
+        torch.testing.assert_close(mapped[key].squeeze(-1), reference[key], rtol=1e-5, atol=1e-5)

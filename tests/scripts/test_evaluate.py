@@ -1,16 +1,20 @@
-"""eval: seeded reproducibility, the protocol's counters, BC / In-Context / Gen-CoT in one harness, bad input."""
+"""eval: seeded reproducibility for any --num-envs, the protocol's counters, BC / In-Context / Gen-CoT, bad input."""
 import argparse
 import json
 import math
 import shutil
 
 import pytest
+import torch
+from tensordict.nn import TensorDictModule
 
+from talker_rl.data import annotate_demos, build_evidence
+from talker_rl.envs import make_env
+from talker_rl.evaluation import EvalPolicy, make_eval_env, run_episodes
 from talker_rl.modules import InContextVLA
 from talker_rl.scripts._args import dataclass_from_namespace
 from talker_rl.scripts.collect import CollectConfig, collect
 from talker_rl.scripts.evaluate import EvalConfig, add_arguments, evaluate, load_policy, run, wilson_interval
-from talker_rl.scripts.quickstart import annotate_demos
 from talker_rl.scripts.train_sft import TrainSFTConfig
 from talker_rl.scripts.train_sft import run as train
 
@@ -25,12 +29,13 @@ def checkpoints(tmp_path_factory):
     demos = root / "demos"
     collect(CollectConfig(env="testing:point", episodes=3, out=str(demos), image_size=32, logger="none", videos=0),
             progress=False)
-    annotate_demos(demos, root / "annotated", annotation={"period": 5, "seed": 0})
+    annotate_demos(demos, root / "annotated", {"period": 5, "seed": 0})
     runs = {}
-    for name, data, scheme in (("bc", demos, "inject-action-only"), ("in-context", root / "annotated", "inject-action-only"),
-                               ("gen-cot", root / "annotated", "generate")):
-        runs[name] = train(TrainSFTConfig(demos=str(data), out=str(root / name), scheme=scheme, **TINY),
-                           progress=False)["policy"]
+    for name, data, scheme, evidence in (("bc", demos, "inject-action-only", "none"),
+                                         ("in-context", root / "annotated", "inject-action-only", "demos"),
+                                         ("gen-cot", root / "annotated", "generate", "demos")):
+        runs[name] = train(TrainSFTConfig(demos=str(data), out=str(root / name), scheme=scheme, evidence=evidence,
+                                          **TINY), progress=False)["policy"]
     runs["root"] = root
     return runs
 
@@ -39,20 +44,20 @@ def _episodes(results):
     return [{k: v for k, v in row.items() if k != "timing"} for row in results["episodes"]]
 
 
-def test_same_checkpoint_env_seeds_give_identical_episodes(checkpoints):
+def test_same_episodes_for_any_number_of_envs(checkpoints):
     first = evaluate(checkpoints["in-context"], replan_every=3, **EVAL)
-    second = evaluate(checkpoints["in-context"], replan_every=3, **EVAL)
+    three = evaluate(checkpoints["in-context"], replan_every=3, num_envs=3, **EVAL)
+    two = evaluate(checkpoints["in-context"], replan_every=3, num_envs=2, **EVAL)  # a partial second wave
     assert first["kind"] == "in-context" and first["protocol"]["caption_mode"] == "pipeline"
-    assert _episodes(first) == _episodes(second)
+    assert _episodes(first) == _episodes(three) == _episodes(two)
     rows = first["episodes"]
     assert [r["seed"] for r in rows] == [500, 501, 502]
     for row in rows:
         assert row["steps"] <= 10 and row["decisions"] == math.ceil(row["steps"] / 3)
-        assert row["keyframes"][0] == 0  # the first frame is always a keyframe
+        assert 1 <= row["decisions_with_evidence"] <= row["decisions"]  # the first frame is always a keyframe
         # depth runs once per keyframe, the oracle detector too; the VLM is only a fallback
-        assert row["tool_calls"]["depth"] == len(row["keyframes"]) == row["tool_calls"]["detector"]
-        gaps = [b - a for a, b in zip(row["keyframes"], row["keyframes"][1:])]
-        assert gaps and max(gaps) <= 5  # period 5 of the annotation (gripper changes add keyframes)
+        assert row["tool_calls"]["depth"] == row["tool_calls"]["detector"] >= math.ceil(row["steps"] / 5)
+        assert row["timing"]["decision_ms"] > 0
     # each episode depends only on its seed, not on the episodes played before it
     alone = evaluate(checkpoints["in-context"], replan_every=3, **{**EVAL, "episodes": 1, "seed": 502})
     assert _episodes(alone)[0] == {**_episodes(first)[2], "episode": 0}
@@ -60,38 +65,79 @@ def test_same_checkpoint_env_seeds_give_identical_episodes(checkpoints):
     successes = sum(r["success"] for r in rows)
     assert task["successes"] == successes and task["success_rate"] == successes / 3
     assert task["ci95"] == list(wilson_interval(successes, 3))
+    assert "| testing:point | " in first["table"]
 
 
 def test_bc_and_gen_cot_in_the_same_harness(checkpoints):
     bc = evaluate(checkpoints["bc"], **EVAL)
     assert bc["kind"] == "bc" and bc["protocol"]["caption_mode"] == "empty"
     for row in bc["episodes"]:
-        assert row["keyframes"] == [] and sum(row["tool_calls"].values()) == 0
+        assert row["decisions_with_evidence"] == 0 and sum(row["tool_calls"].values()) == 0
         assert row["decisions"] == math.ceil(row["steps"] / 4)  # whole chunks of 4
-    assert _episodes(bc) == _episodes(evaluate(checkpoints["bc"], **EVAL))
+    assert _episodes(bc) == _episodes(evaluate(checkpoints["bc"], num_envs=3, **EVAL))
     cot = evaluate(checkpoints["gen-cot"], **{**EVAL, "episodes": 1, "max_steps": 4})
     assert cot["kind"] == "gen-cot" and cot["protocol"]["caption_mode"] == "generate"
     assert cot["episodes"][0]["decisions"] == 1 and sum(cot["episodes"][0]["tool_calls"].values()) == 0
 
 
 def test_wait_steps_are_not_policy_steps(checkpoints):
+    plain = evaluate(checkpoints["in-context"], **{**EVAL, "episodes": 1, "max_steps": 5})["episodes"][0]
     results = evaluate(checkpoints["in-context"], wait_steps=3, **{**EVAL, "episodes": 1, "max_steps": 5})
     row = results["episodes"][0]
     assert row["steps"] <= 5 and results["protocol"]["wait_steps"] == 3
-    # the tools ran at reset (during the wait), so the first policy step is no keyframe unless periodic / gripper
-    assert row["tool_calls"]["depth"] >= len(row["keyframes"]) + 1
+    assert row["decisions"] == math.ceil(row["steps"] / 4)
+    # the tools ran during the wait (the reset frame is a keyframe)
+    assert row["tool_calls"]["depth"] >= 1 and plain["tool_calls"]["depth"] >= 1
 
 
 def test_results_json_and_video(checkpoints, tmp_path):
     results = evaluate(checkpoints["in-context"], videos=1, out=tmp_path / "ev", **{**EVAL, "episodes": 2})
     stored = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert _episodes(stored) == _episodes(results)
+    assert {"decisions", "decisions_with_evidence", "tool_calls"} <= set(stored["episodes"][0])
     assert len(results["videos"]) == 1 and results["videos"][0].endswith("testing-point_ep000_seed500.mp4")
     from talker_rl.viz import read_video
 
     frames = read_video(results["videos"][0])
     assert frames.shape[0] == results["episodes"][0]["steps"] + 1 + 10  # steps, final frame, 10 held
     assert frames.shape[2] == 32 * 3  # default video_scale 3
+
+
+def test_any_tensordict_module_can_be_evaluated():
+    """A policy that is not an InContextVLA: a constant chunk upwards (away from the cube), evidence on."""
+    actor = TensorDictModule(
+        lambda state: torch.tensor([0.0, 0.0, 1.0, -1.0]).expand(*state.shape[:-1], 2, 4).clone(),
+        in_keys=[("observation", "state")], out_keys=[("vla_action", "chunk")],
+    )
+
+    def base():
+        env = make_env("testing:point", image_size=32)
+        env.max_episode_steps = 6
+        return env
+
+    results = {}
+    for n in (1, 3):
+        env, workers = make_eval_env(base, num_envs=n, evidence=lambda: build_evidence({"period": 2}))
+        try:
+            results[n] = run_episodes(env, workers, EvalPolicy(actor, caption_mode="pipeline"), seeds=[7, 8, 9],
+                                      max_steps=6)
+        finally:
+            env.close()
+    strip = [[{k: v for k, v in r.items() if k != "timing"} for r in rows] for rows in results.values()]
+    assert strip[0] == strip[1]
+    for row in results[1]:
+        assert row["steps"] == 6 and row["decisions"] == 3  # chunks of 2
+        assert row["decisions_with_evidence"] == 3  # period 2 with chunks of 2: every decision reads evidence
+        assert row["tool_calls"]["depth"] == 4  # observations 0, 2, 4 and the final one (6)
+    # a policy whose action size differs from the env's
+    wrong = TensorDictModule(lambda state: torch.zeros(*state.shape[:-1], 2, 3), in_keys=[("observation", "state")],
+                             out_keys=[("vla_action", "chunk")])
+    env, workers = make_eval_env(base)
+    try:
+        with pytest.raises(ValueError, match="the policy's actions have 3 dimensions but the env takes 4"):
+            run_episodes(env, workers, EvalPolicy(wrong, caption_mode="empty"), seeds=[0], max_steps=2)
+    finally:
+        env.close()
 
 
 def test_wilson_interval():
@@ -121,34 +167,49 @@ def test_missing_and_corrupt_checkpoints(checkpoints, tmp_path):
         load_policy(broken)
 
 
+def test_checkpoint_without_evidence_config(checkpoints, tmp_path):
+    bare = tmp_path / "bare"
+    shutil.copytree(checkpoints["in-context"], bare)
+    (bare / "evidence.json").unlink()
+    with pytest.raises(ValueError, match=r"has no evidence config \(evidence.json.*pass --evidence none"):
+        evaluate(bare, **EVAL)
+    results = evaluate(bare, evidence="none", **{**EVAL, "episodes": 1})
+    assert results["protocol"]["caption_mode"] == "empty"
+    record = json.loads((checkpoints["root"] / "in-context" / "policy" / "evidence.json").read_text())
+    assert record["kind"] == "in-context" and record["evidence"]["period"] == 5 and record["image_size"] == [32, 32]
+
+
 def test_policy_env_mismatch(checkpoints, tmp_path):
     other = InContextVLA(action_dim=3, chunk_size=2, state_dim=4, hidden_size=32, num_layers=1, num_heads=2,
                          image_patch_size=4, image_grid_size=2)
     other.save_pretrained(tmp_path / "three")
     with pytest.raises(ValueError, match=r"action_dim=3 does not match env 'testing:point' \(action dim 4\)"):
-        evaluate(tmp_path / "three", **EVAL)
+        evaluate(tmp_path / "three", evidence="none", **EVAL)
     with pytest.raises(ValueError, match=r"trained on 32x32 images but env 'testing:point' renders 48x48"):
         evaluate(checkpoints["in-context"], image_size=48, **EVAL)
     with pytest.raises(ValueError, match=r"Unknown env name 'testing:nothing'. Available: \["):
         evaluate(checkpoints["in-context"], **{**EVAL, "env": "testing:nothing"})
     with pytest.raises(ValueError, match="replan_every=5 exceeds the policy's chunk_size=4"):
         evaluate(checkpoints["in-context"], replan_every=5, **EVAL)
-    with pytest.raises(ValueError, match="needs the annotation of the training demos"):
+    with pytest.raises(ValueError, match="trained without evidence"):
         evaluate(checkpoints["bc"], evidence="pipeline", **EVAL)
 
 
 def test_cli_arguments_and_run(checkpoints):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    assert "no-op steps at the start" in parser.format_help()
+    assert "no-op steps at the start" in parser.format_help() and "--num-envs" in parser.format_help()
     args = parser.parse_args(["--policy", checkpoints["bc"], "--env", "testing:point", "--episodes", "1",
-                              "--max-steps", "3", "--replan-every", "2"])
+                              "--max-steps", "3", "--replan-every", "2", "--num-envs", "2"])
     config = dataclass_from_namespace(EvalConfig, args)
     summary = run(config)
     assert summary["results"].endswith("bc/eval-testing-point-seed10000/results.json")
+    assert summary["table"].startswith("| task | successes")
     stored = json.loads(open(summary["results"]).read())
     assert stored["protocol"]["replan_every"] == 2 and stored["episodes"][0]["seed"] == 10000
     with pytest.raises(ValueError, match="policy must be set"):
         EvalConfig()
     with pytest.raises(ValueError, match="episodes must be >= 1"):
         EvalConfig(policy="x", episodes=0)
+    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+        EvalConfig(policy="x", num_envs=0)

@@ -7,7 +7,8 @@ import torch
 
 from talker_rl import schema
 from talker_rl.data import load_demos, load_episode, read_manifest
-from talker_rl.scripts.quickstart import QuickstartConfig, annotate_demos, run
+from talker_rl.data import annotate_demos
+from talker_rl.scripts.quickstart import QuickstartConfig, run
 
 
 def test_tiny_quickstart_writes_the_report(tmp_path):
@@ -39,7 +40,7 @@ def test_annotate_demos_keeps_the_episodes_and_adds_captions(tmp_path):
 
     collect(CollectConfig(env="testing:point", episodes=2, out=str(tmp_path / "d"), image_size=32, logger="none",
                           videos=0), progress=False)
-    stats = annotate_demos(tmp_path / "d", tmp_path / "a", annotation={"period": 4})
+    stats = annotate_demos(tmp_path / "d", tmp_path / "a", {"period": 4})
     plain, annotated = load_demos(tmp_path / "d")[:], load_demos(tmp_path / "a")[:]
     assert read_manifest(tmp_path / "a")["episodes"] == read_manifest(tmp_path / "d")["episodes"]
     assert torch.equal(plain[schema.ACTION_KEY], annotated[schema.ACTION_KEY])
@@ -50,7 +51,7 @@ def test_annotate_demos_keeps_the_episodes_and_adds_captions(tmp_path):
     assert sum(bool(c) for c in captions[:steps]) >= len(range(0, steps, 4))
     assert stats["episodes"] == 2 and stats["annotated_keyframes"] == sum(bool(c) for c in captions)
     with pytest.raises(FileNotFoundError, match="is not a demo directory"):
-        annotate_demos(tmp_path / "nothing", tmp_path / "b", annotation={})
+        annotate_demos(tmp_path / "nothing", tmp_path / "b", {})
 
 
 def test_load_demos_keeps_per_step_captions(tmp_path):
@@ -58,6 +59,6 @@ def test_load_demos_keeps_per_step_captions(tmp_path):
 
     collect(CollectConfig(env="testing:point", episodes=1, out=str(tmp_path / "d"), image_size=32, logger="none",
                           videos=0), progress=False)
-    annotate_demos(tmp_path / "d", tmp_path / "a", annotation={"period": 4})
+    annotate_demos(tmp_path / "d", tmp_path / "a", {"period": 4})
     expected = list(load_episode(tmp_path / "a", 0)[schema.CAPTION_KEY])
     assert list(load_demos(tmp_path / "a")[:][schema.CAPTION_KEY]) == expected

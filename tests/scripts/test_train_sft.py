@@ -1,16 +1,20 @@
 """train-sft: overfit a few demos, exact resume, captions and the three schemes, arguments."""
 import argparse
+import importlib.util
+import json
+from pathlib import Path
 
 import pytest
 import torch
 from tensordict import NonTensorStack
 
 from talker_rl import schema
-from talker_rl.data import DemoWriter, load_demos, load_episode, read_manifest
+from talker_rl.data import ANNOTATION_FILE, DemoWriter, EvidenceConfig, load_demos, load_episode, read_manifest
 from talker_rl.modules import InContextVLA
 from talker_rl.objectives import MaskedBCLoss
 from talker_rl.scripts._args import dataclass_from_namespace
 from talker_rl.scripts.collect import CollectConfig, collect
+from talker_rl.evaluation import training_checkpoint
 from talker_rl.scripts.train_sft import TrainSFTConfig, add_arguments, latest_checkpoint, run
 
 # threads=1: on a shared CPU, intra-op threads of several processes oversubscribe the cores.
@@ -41,11 +45,12 @@ def captioned_demos(demos, tmp_path_factory):
         episode.set(schema.CAPTION_KEY, NonTensorStack(*captions))
         writer.write_episode(record["index"], episode.exclude("episode"))
     writer.consolidate()
+    (out / ANNOTATION_FILE).write_text(json.dumps(EvidenceConfig(period=2).to_dict()))
     return out
 
 
 def test_overfits_a_few_demos(demos, tmp_path):
-    summary = run(TrainSFTConfig(demos=str(demos), out=str(tmp_path / "run"), steps=300, batch_size=16, lr=3e-3,
+    summary = run(TrainSFTConfig(demos=str(demos), evidence="none", out=str(tmp_path / "run"), steps=300, batch_size=16, lr=3e-3,
                                  warmup_steps=10, checkpoint_every=1000, **{**TINY, "logger": "csv", "chunk_size": 8}),
                   progress=False)
     assert not summary["has_captions"]  # plain BC on demos without captions
@@ -53,6 +58,8 @@ def test_overfits_a_few_demos(demos, tmp_path):
     assert summary["metrics"]["separator_accuracy"] == 1.0
     logs = list((tmp_path / "run" / "logs").rglob("loss_action.csv"))
     assert logs and len(logs[0].read_text().splitlines()) == 30  # logged every 10 steps
+    if importlib.util.find_spec("matplotlib") is not None:  # the training curves next to the CSV files
+        assert summary["curves"].endswith("curves.png") and Path(summary["curves"]).read_bytes()[:4] == b"\x89PNG"
     # the saved policy acts like the trained one: greedy actions reproduce the demo chunks' tokens
     policy = InContextVLA.from_pretrained(summary["policy"]).eval()
     data = load_demos(demos)[:8].clone()
@@ -68,7 +75,7 @@ def _state(path):
 
 
 def test_resume_continues_exactly(demos, tmp_path, monkeypatch):
-    config = dict(demos=str(demos), steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2, **TINY)
+    config = dict(demos=str(demos), evidence="none", steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2, **TINY)
     reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **config), progress=False)
 
     original = MaskedBCLoss.forward
@@ -84,22 +91,34 @@ def test_resume_continues_exactly(demos, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         run(TrainSFTConfig(out=str(tmp_path / "resumed"), **config), progress=False)
     monkeypatch.setattr(MaskedBCLoss, "forward", original)
-    assert latest_checkpoint(tmp_path / "resumed").name == "step_00000004"
+    assert latest_checkpoint(tmp_path / "resumed").name == "step-000000000004"
     resumed = run(TrainSFTConfig(out=str(tmp_path / "resumed"), **config), progress=False)
     assert resumed["start_step"] == 4
     a, b = _state(reference["policy"]), _state(resumed["policy"])
     for name in a:
         torch.testing.assert_close(b[name], a[name], rtol=0, atol=0, msg=name)
     assert resumed["metrics"] == reference["metrics"]
-    opt_a = torch.load(tmp_path / "reference/checkpoints/step_00000006/trainer_state.pt", weights_only=True)
-    opt_b = torch.load(tmp_path / "resumed/checkpoints/step_00000006/trainer_state.pt", weights_only=True)
-    for key, value in opt_a["optimizer"]["state"].items():
+    states = []
+    for name in ("reference", "resumed"):
+        sampler = torch.Generator()
+        loaded = InContextVLA.from_pretrained(reference["policy"])
+        optimizer = torch.optim.AdamW(loaded.parameters())
+        training_checkpoint(loaded, optimizer, sampler, {"kind": "bc", "evidence": None, "env": None, "image_size": None}).load(tmp_path / name / "checkpoints" / "step-000000000006")
+        states.append((optimizer.state_dict(), sampler.get_state()))
+    (opt_a, rng_a), (opt_b, rng_b) = states
+    for key, value in opt_a["state"].items():
         for name, tensor in value.items():
-            torch.testing.assert_close(opt_b["optimizer"]["state"][key][name], tensor, rtol=0, atol=0)
-    assert torch.equal(opt_a["sampler_rng"], opt_b["sampler_rng"])
-    # only the last keep_checkpoints (3) remain
+            torch.testing.assert_close(opt_b["state"][key][name], tensor, rtol=0, atol=0)
+    assert torch.equal(rng_a, rng_b)
+    # only the last keep_checkpoints (3) remain, each loadable by eval
     assert sorted(p.name for p in (tmp_path / "resumed/checkpoints").iterdir()) == [
-        "step_00000002", "step_00000004", "step_00000006"]
+        "step-000000000002", "step-000000000004", "step-000000000006"]
+    from talker_rl.evaluation import find_policy_dir, read_evidence_record
+
+    step_policy = find_policy_dir(tmp_path / "resumed/checkpoints/step-000000000006")
+    assert read_evidence_record(step_policy)["kind"] == "bc"
+    for name, value in InContextVLA.from_pretrained(step_policy).state_dict().items():
+        torch.testing.assert_close(value, b[name], rtol=0, atol=0)
     with pytest.raises(ValueError, match=r"holds a run with other arguments \(lr=0.0003\)"):
         run(TrainSFTConfig(out=str(tmp_path / "resumed"), **{**config, "lr": 1e-3}), progress=False)
 
@@ -137,3 +156,19 @@ def test_arguments(demos):
 def test_missing_demos(tmp_path):
     with pytest.raises(FileNotFoundError, match="is not a demo directory"):
         run(TrainSFTConfig(demos=str(tmp_path / "nothing"), out=str(tmp_path / "run"), **TINY), progress=False)
+
+
+def test_plain_demos_with_an_in_context_scheme_are_refused(demos, tmp_path):
+    with pytest.raises(ValueError, match=r"have no captions, so an In-Context policy would silently train as plain"):
+        run(TrainSFTConfig(demos=str(demos), out=str(tmp_path / "run"), steps=2, **TINY), progress=False)
+    with pytest.raises(ValueError, match="supervises the evidence text but --evidence none blanks every caption"):
+        TrainSFTConfig(demos=str(demos), scheme="generate", evidence="none")
+
+
+@pytest.mark.parametrize("kind", ["tensorboard", "wandb"])
+def test_optional_loggers_offline(demos, tmp_path, kind, monkeypatch):
+    pytest.importorskip(kind)  # the tensorboard / wandb extras of pyproject
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    summary = run(TrainSFTConfig(demos=str(demos), evidence="none", out=str(tmp_path / kind), steps=2, batch_size=4,
+                                 log_every=1, **{**TINY, "logger": kind}), progress=False)
+    assert summary["steps"] == 2 and any((tmp_path / kind / "logs").rglob("*"))

@@ -14,7 +14,7 @@ from talker_rl import schema
 from talker_rl.captions import CAPTION_KEY, CaptionEngine, EvidenceTuple, RoundTripFilter
 from talker_rl.testing import PointTabletopEnv
 from talker_rl.transforms import make_evidence_pipeline
-from talker_rl.transforms._captions import CaptionRenderer
+from talker_rl.transforms import CaptionRenderer
 
 
 def make_env(non_keyframe="empty", period=3):
@@ -106,9 +106,12 @@ def test_offline_carry_restarts_at_episode_boundaries():
             ("next", schema.DONE_KEY): torch.tensor([done]),
         }, batch_size=[])
     td = torch.stack([row(1.0, True, False), row(2.0, False, True), row(3.0, False, False)])
-    out = captions_of(CaptionRenderer(single_template=True, non_keyframe="carry")(td))
+    out = captions_of(CaptionRenderer(single_template=True, non_keyframe="carry", time_dim=0)(td.clone()))
     assert out == ["<spatial>gripper: (x=1, y=5)</spatial>"] * 2 + [""]
-    out = captions_of(CaptionRenderer(single_template=True)(td))
+    out = captions_of(CaptionRenderer(single_template=True, time_dim=0)(td.clone()))
+    assert out == ["<spatial>gripper: (x=1, y=5)</spatial>", "", ""]
+    # rows alone (no time declared): nothing is carried from row 0 to row 1
+    out = captions_of(CaptionRenderer(single_template=True, non_keyframe="carry")(td.clone()))
     assert out == ["<spatial>gripper: (x=1, y=5)</spatial>", "", ""]
 
 
@@ -140,3 +143,28 @@ def test_errors():
         CaptionRenderer()(td.clone())
     out = CaptionRenderer(invalid="abstain", single_template=True)(td.clone())
     assert captions_of(out) == ["<spatial>gripper: (x=1, y=1); cube could not be located</spatial>"]
+
+
+def make_caption_pipeline():
+    pipeline = make_evidence_pipeline(max_objects=2, period=3)
+    pipeline.append(CaptionRenderer(seed=0, non_keyframe="carry"))
+    return pipeline
+
+
+from _battery import TransformBattery  # noqa: E402
+
+
+class TestCaptionRendererBattery(TransformBattery):
+    make_transform = staticmethod(make_caption_pipeline)
+    out_keys = [CAPTION_KEY]
+    model_key = schema.KEYFRAME_KEY
+
+
+def test_carry_reads_the_previous_caption_from_the_input():
+    renderer = CaptionRenderer(single_template=True, non_keyframe="carry")
+    prev = TensorDict({}, batch_size=[2])
+    prev.set(CAPTION_KEY, NonTensorStack.from_list(["<spatial>a</spatial>", "<spatial>b</spatial>"]))
+    nxt = TensorDict({schema.KEYFRAME_KEY: torch.tensor([[False], [False]])}, batch_size=[2])
+    out = renderer._step(prev, nxt)
+    assert captions_of(out) == ["<spatial>a</spatial>", "<spatial>b</spatial>"]
+    assert captions_of(CaptionRenderer(single_template=True)._step(prev, nxt.clone())) == ["", ""]

@@ -10,15 +10,8 @@ from torchrl.envs import Compose, TransformedEnv
 from _battery import TransformBattery, point_env, raw_rollout, two_arm_env
 from talker_rl import schema
 from talker_rl.tools import SegmentationOracle, SimDepth
-from talker_rl.transforms import (
-    DEPTH_MAP_KEY,
-    DepthEstimation,
-    DepthSampling,
-    GripperProjection,
-    InstructionParser,
-    ObjectDetection,
-    sample_patches,
-)
+from talker_rl.transforms import DepthEstimation, DepthSampling, GripperProjection, InstructionParser, ObjectDetection, sample_patches
+from talker_rl.schema import DEPTH_MAP_KEY
 
 
 def make_depth():

@@ -12,17 +12,8 @@ from _battery import TransformBattery, point_env, raw_rollout, two_arm_env
 from talker_rl import schema
 from talker_rl.tools import Detection, LocatorAnswer, ScriptedVLM, SegmentationOracle
 from talker_rl.tools._oracle import describe_position, match_objects
-from talker_rl.transforms import (
-    LOCATOR_TEXT_KEY,
-    OBJECT_DESCRIPTIONS_KEY,
-    OBJECTS_MATCHES_MASK_KEY,
-    OBJECTS_MATCHES_UV_KEY,
-    InstructionParser,
-    KeyframeGate,
-    ObjectDetection,
-    ToolCascade,
-    VLMLocator,
-)
+from talker_rl.transforms import InstructionParser, KeyframeGate, ObjectDetection, ToolCascade, VLMLocator
+from talker_rl.schema import LOCATOR_TEXT_KEY, OBJECT_DESCRIPTIONS_KEY, OBJECTS_MATCHES_MASK_KEY, OBJECTS_MATCHES_UV_KEY
 
 OBJ = schema.OBJECTS_UV_KEY, schema.OBJECTS_SCORE_KEY, schema.OBJECTS_SOURCE_KEY
 
@@ -52,6 +43,7 @@ class TestObjectDetectionBattery(TransformBattery):
 class TestVLMLocatorBattery(TransformBattery):
     make_transform = staticmethod(make_locator)
     out_keys = [*OBJ, OBJECT_DESCRIPTIONS_KEY, LOCATOR_TEXT_KEY]
+    noise_key = LOCATOR_TEXT_KEY
 
 
 class TestToolCascadeBattery(TransformBattery):
@@ -74,11 +66,17 @@ def test_oracle_pixels_are_mask_centroids_on_multi_object_scene():
             if source[t, slot] == schema.SOURCE_DETECTOR:
                 expected = mask_centroid(seg, object_id)
                 np.testing.assert_allclose(out["evidence", "objects", "uv"][t, slot].numpy(), expected, atol=1e-4)
-            else:  # abstained: the object is (almost) hidden, and no pixel is invented
-                assert (seg == int(object_id)).sum() < 0.2 * (data["observation", "segmentation"] == int(object_id)).sum((1, 2, 3)).max()
+            else:  # abstained: the object is unseen or mostly behind nearer instances; no pixel invented
+                rows, cols = np.nonzero(seg == int(object_id))
+                if rows.size:
+                    depth = data["observation", "depth"][t, 0].numpy()
+                    visible = SegmentationOracle._visible_fraction(seg, rows, cols, int(object_id), {"depth": depth})
+                    assert visible < 0.2
                 assert torch.isnan(out["evidence", "objects", "uv"][t, slot]).all()
     assert (source == schema.SOURCE_DETECTOR).float().mean() > 0.6
-    assert out["evidence", "tool_calls"][:, 1].tolist() == list(range(1, data.shape[0] + 1))
+    assert out["evidence", "tool_calls"][:, 1].tolist() == [1] * data.shape[0]  # rows alone: own calls
+    along_time = Compose(InstructionParser(max_objects=3), ObjectDetection(SegmentationOracle(), time_dim=0))
+    assert along_time(data.clone())["evidence", "tool_calls"][:, 1].tolist() == list(range(1, data.shape[0] + 1))
 
 
 def test_all_matches_are_kept():
@@ -109,6 +107,33 @@ def test_unknown_object_abstains_or_raises():
     assert SegmentationOracle()(np.zeros((8, 8, 3), np.uint8), ["banana"], context) == [[]]
     with pytest.raises(KeyError, match="banana.*Available: \\['cube'\\]"):
         SegmentationOracle(on_unknown="raise")(np.zeros((8, 8, 3), np.uint8), ["banana"], context)
+
+
+def test_oracle_score_is_stateless():
+    # the score of a frame never depends on frames seen before (replay-buffer rows, branches)
+    seg_small = np.full((10, 10), -1)
+    seg_small[0:2, 0:2] = 5
+    seg_big = np.full((10, 10), -1)
+    seg_big[0:4, 0:4] = 5
+    context = lambda seg: {"segmentation": seg, "object_ids": [5], "object_names": ["cube"]}
+    image = np.zeros((10, 10, 3), np.uint8)
+    fresh = SegmentationOracle()(image, ["cube"], context(seg_small))[0][0].score
+    oracle = SegmentationOracle()
+    oracle(image, ["cube"], context(seg_big))
+    assert oracle(image, ["cube"], context(seg_small))[0][0].score == fresh == 1.0
+
+
+def test_occluders_farther_than_the_object_do_not_count():
+    seg = np.full((10, 10), -1)
+    seg[2:6, 4:6] = 5  # the object, 8 px
+    seg[2:6, 2:4] = 9  # another instance beside it
+    depth = np.full((10, 10), 2.0)
+    depth[2:6, 4:6] = 1.0
+    context = {"segmentation": seg, "object_ids": [5], "object_names": ["cube"], "depth": depth}
+    image = np.zeros((10, 10, 3), np.uint8)
+    assert SegmentationOracle()(image, ["cube"], context)[0][0].score == 1.0  # 9 is behind: no occlusion
+    depth[2:6, 2:4] = 0.5  # 9 in front of the object: half of the footprint hidden
+    assert SegmentationOracle()(image, ["cube"], context)[0][0].score == pytest.approx(0.5)
 
 
 def test_occlusion_lowers_score_and_abstains():

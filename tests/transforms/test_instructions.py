@@ -79,7 +79,7 @@ TABLE = [
     ("open the middle drawer of the cabinet", ["middle drawer", "cabinet"]),
     ("put the bowl on the stove", ["bowl", "stove"]),
     ("put the wine bottle on top of the cabinet", ["wine bottle", "cabinet"]),
-    ("open the top drawer and put the bowl inside", ["top drawer", "bowl"]),
+    ("open the top drawer and put the bowl inside", ["bowl", "top drawer"]),
     ("put the bowl on top of the cabinet", ["bowl", "cabinet"]),
     ("push the plate to the front of the stove", ["plate", "stove"]),
     ("put the cream cheese in the bowl", ["cream cheese", "bowl"]),
@@ -91,7 +91,7 @@ TABLE = [
      ["alphabet soup", "tomato sauce", "basket"]),
     ("put both the cream cheese box and the butter in the basket",
      ["cream cheese box", "butter", "basket"]),
-    ("turn on the stove and put the moka pot on it", ["stove", "moka pot"]),
+    ("turn on the stove and put the moka pot on it", ["moka pot", "stove"]),
     ("put the black bowl in the bottom drawer of the cabinet and close it",
      ["black bowl", "bottom drawer", "cabinet"]),
     ("put the white mug on the left plate and put the yellow and white mug on the right plate",
@@ -117,7 +117,31 @@ TABLE = [
     ("carry the tray to the table", ["tray", "table"]),
     ("close the microwave door", ["microwave door"]),
     ("frobnicate the widget", ["widget"]),
+    # the manipulated object in a later clause: the operated one is its destination
+    ("open the microwave and put the bowl inside", ["bowl", "microwave"]),
+    ("open the drawer and put the bowl in it", ["bowl", "drawer"]),
+    ("turn on the faucet and put the cup under it", ["cup", "faucet"]),
+    ("open the top drawer of the cabinet and put the bowl inside", ["bowl", "top drawer", "cabinet"]),
+    ("open the microwave and put the bowl on the plate", ["bowl", "plate", "microwave"]),
+    ("open the drawer, then pick up the cube", ["cube", "drawer"]),
+    # repeated names told apart by spatial qualifiers
+    ("pick up the black bowl at the front and place it on the black bowl in the middle",
+     ["black bowl at the front", "black bowl in the middle"]),
+    ("pick up the bowl on the left and put it in the bowl on the right",
+     ["bowl on the left", "bowl on the right"]),
+    ("stack the red block on the left on the red block on the right",
+     ["red block on the left", "red block on the right"]),
+    # a qualifier alone (no repeated name) does not change the query
+    ("pick up the black bowl on the left and place it on the plate", ["black bowl", "plate"]),
 ]
+
+
+MULTI_CLAUSE_AND_REPEATED = TABLE[-10:]
+
+
+@pytest.mark.parametrize("text, want", MULTI_CLAUSE_AND_REPEATED)
+def test_later_clause_targets_and_repeated_names(text, want):
+    assert parse_instruction(text) == want
 
 
 def test_table_size():

@@ -7,7 +7,8 @@ from tensordict import TensorDict
 
 from _battery import TransformBattery, two_arm_env
 from talker_rl import schema
-from talker_rl.transforms import OBJECT_QUERIES_KEY, InstructionParser
+from talker_rl.transforms import InstructionParser
+from talker_rl.schema import OBJECT_QUERIES_KEY
 
 
 def make_parser():

@@ -9,12 +9,8 @@ from torchrl.envs.utils import check_env_specs
 
 from _battery import TransformBattery, point_env, raw_rollout, two_arm_env
 from talker_rl import schema
-from talker_rl.transforms import (
-    DEPTH_MAP_KEY,
-    GRIPPER_OBJECT_RELATION_KEY,
-    OBJECT_QUERIES_KEY,
-    make_evidence_pipeline,
-)
+from talker_rl.transforms import make_evidence_pipeline
+from talker_rl.schema import DEPTH_MAP_KEY, GRIPPER_OBJECT_RELATION_KEY, OBJECT_QUERIES_KEY
 
 EVIDENCE = [
     schema.KEYFRAME_KEY,
@@ -40,7 +36,7 @@ class TestPipelineBattery(TransformBattery):
 def test_order_of_the_pipeline():
     names = [type(t).__name__ for t in make_evidence_pipeline(detector_dropout=0.2, centroid_noise_px=2.0)]
     assert names == [
-        "KeyframeGate", "InstructionParser", "GripperProjection", "DepthEstimation", "ObjectDetection",
+        "KeyframeGate", "EpisodeSeed", "InstructionParser", "GripperProjection", "DepthEstimation", "ObjectDetection",
         "DetectorDropout", "CentroidNoise", "VLMLocator", "DepthSampling", "SpatialRelations",
     ]
     assert "ObjectDetection" not in [type(t).__name__ for t in make_evidence_pipeline(cascade="vlm")]
@@ -67,7 +63,7 @@ def test_annotating_a_replay_buffer_of_demos():
     rb = ReplayBuffer(storage=LazyTensorStorage(10))
     rb.extend(data)
     stored = rb[:]  # a stored trajectory, batch [T]
-    out = make_evidence_pipeline(max_objects=2, period=3, on_gripper_change=False)(stored.clone())
+    out = make_evidence_pipeline(max_objects=2, period=3, on_gripper_change=False, time_dim=0)(stored.clone())
     assert out["evidence", "keyframe"].squeeze(-1).tolist() == [True, False, False, True, False, False]
     assert out["evidence", "tool_calls"][:, 1].tolist() == [1, 1, 1, 2, 2, 2]
     uv = out["evidence", "objects", "uv"]
@@ -75,6 +71,75 @@ def test_annotating_a_replay_buffer_of_demos():
     # a keyframe row gets the same evidence as a single-frame call
     single = make_evidence_pipeline(max_objects=2)(data[3].clone())
     torch.testing.assert_close(single["evidence", "objects", "uv"], uv[3], equal_nan=True)
+    # without a declared time dim, every row is annotated alone
+    rows = make_evidence_pipeline(max_objects=2, period=3)(stored.clone())
+    assert rows["evidence", "keyframe"].all() and rows["evidence", "tool_calls"][:, 1].tolist() == [1] * 6
+    for t in range(6):
+        alone = make_evidence_pipeline(max_objects=2)(data[t].clone())
+        torch.testing.assert_close(rows["evidence", "objects", "uv"][t], alone["evidence", "objects", "uv"], equal_nan=True)
+
+
+def test_decisions_and_the_gating_sweep_through_the_pipeline():
+    def keyframes(**options):
+        env = TransformedEnv(point_env(), make_evidence_pipeline(max_objects=1, **options))
+        env.set_seed(0)
+        calls = []
+
+        def policy(td):  # closes the gripper from step 6 on
+            calls.append(1)
+            return td.set("action", torch.tensor([0.0, 0.0, 0.0, 1.0 if len(calls) > 5 else -1.0]))
+
+        r = env.rollout(24, policy, break_when_any_done=False)
+        decision = r["evidence", "decision"].squeeze(-1)
+        keyframe = r["evidence", "keyframe"].squeeze(-1)
+        assert not (keyframe & ~decision).any()
+        # tools ran exactly on the keyframes, and every keyframe was read by a decision
+        assert int(r["next", "evidence", "tool_calls"][-1, 0]) == int(keyframe.sum()) + int(
+            r["next", "evidence", "keyframe"][-1].sum())
+        return [t for t, k in enumerate(keyframe.tolist()) if k]
+
+    assert keyframes(schedule="initial", decision_every=4) == [0]
+    assert keyframes(schedule="gripper_change", decision_every=4) == [0, 8]
+    assert keyframes(schedule="periodic", period=2, decision_every=4) == [0, 8, 16]
+    assert keyframes(schedule="every_decision", decision_every=4) == [0, 4, 8, 12, 16, 20]
+    assert keyframes(period=10) == [0, 6, 16]  # H = 1: the gripper change itself, then 10 steps
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        make_evidence_pipeline(schedule="often")
+
+
+class _Dummy:
+    """A backend that is never called (the option checks run at construction)."""
+
+    def __init__(self, **attributes):
+        self.__dict__.update(attributes)
+
+    def __call__(self, *args):
+        raise AssertionError("not called")
+
+
+def test_detector_box_threshold_must_be_below_the_fallback_threshold():
+    models = {"depth": _Dummy(), "vlm": _Dummy(), "detector": _Dummy(box_threshold=0.35)}
+    with pytest.raises(ValueError, match=r"keeps boxes scoring >= 0.35.*detector_threshold=0.3"):
+        make_evidence_pipeline(backend="hf", hf_models=models)
+    models["detector"] = _Dummy(box_threshold=0.25)
+    assert make_evidence_pipeline(backend="hf", hf_models=models) is not None
+    make_evidence_pipeline(backend="hf", hf_models={**models, "detector": _Dummy(box_threshold=0.35)}, cascade="detector")
+
+
+def test_scripted_vlm_options_reach_the_vlm():
+    def run(**options):
+        env = TransformedEnv(point_env(), make_evidence_pipeline(max_objects=1, cascade="vlm", **options))
+        env.set_seed(0)
+        return env.reset()
+
+    exact, degraded = run(), run(vlm_noise_px=6.0, vlm_confidence=0.55)
+    assert exact["evidence", "objects", "score"].tolist() == pytest.approx([0.8])
+    assert degraded["evidence", "objects", "score"].tolist() == pytest.approx([0.55])
+    assert not torch.allclose(exact["evidence", "objects", "uv"], degraded["evidence", "objects", "uv"])
+    hidden = run(vlm_occlusion_aware=True, vlm_min_visible_px=10_000)  # nothing shows that many pixels
+    assert hidden["evidence", "objects", "source"].tolist() == [schema.SOURCE_NONE]
+    assert torch.isnan(hidden["evidence", "objects", "uv"]).all()
+    assert "hidden" in hidden.get("object_locator_text").tolist()[0]
 
 
 def test_unknown_options():
@@ -129,8 +194,9 @@ def test_hf_pipeline_runs_end_to_end_on_tiny_models(tiny_models):
     pipeline = make_evidence_pipeline(
         backend="hf", detector="owlv2", hf_models=tiny_models, max_objects=2, period=2
     )
-    assert type(pipeline[3].backend).__name__ == "TransformersDepth"
-    assert type(pipeline[4].backend).__name__ == "OWLv2Detector"
+    by_name = {type(t).__name__: t for t in pipeline}
+    assert type(by_name["DepthEstimation"].backend).__name__ == "TransformersDepth"
+    assert type(by_name["ObjectDetection"].backend).__name__ == "OWLv2Detector"
     env = TransformedEnv(point_env(), pipeline)
     env.set_seed(0)
     r = env.rollout(2, break_when_any_done=False)

@@ -6,16 +6,8 @@ import torch
 from tensordict import TensorDict
 
 from _battery import TransformBattery, two_arm_env
-from talker_rl.transforms import (
-    GRIPPER_OBJECT_DEPTH_DIFF_KEY,
-    GRIPPER_OBJECT_OFFSET_KEY,
-    GRIPPER_OBJECT_RELATION_KEY,
-    OBJECT_OBJECT_OFFSET_KEY,
-    OBJECT_OBJECT_RELATION_KEY,
-    RELATION_UNKNOWN,
-    SpatialRelations,
-    make_evidence_pipeline,
-)
+from talker_rl.transforms import RELATION_UNKNOWN, SpatialRelations, make_evidence_pipeline
+from talker_rl.schema import GRIPPER_OBJECT_DEPTH_DIFF_KEY, GRIPPER_OBJECT_OFFSET_KEY, GRIPPER_OBJECT_RELATION_KEY, OBJECT_OBJECT_OFFSET_KEY, OBJECT_OBJECT_RELATION_KEY
 
 
 def make_pipeline_relations():

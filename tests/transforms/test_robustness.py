@@ -12,6 +12,7 @@ from talker_rl.tools import ScriptedVLM, SegmentationOracle
 from talker_rl.transforms import (
     CentroidNoise,
     DetectorDropout,
+    EpisodeSeed,
     InstructionParser,
     KeyframeGate,
     ObjectDetection,
@@ -20,30 +21,43 @@ from talker_rl.transforms import (
 
 
 def make_noise():
-    return Compose(KeyframeGate(period=2), InstructionParser(max_objects=2), ObjectDetection(SegmentationOracle()), CentroidNoise(3.0, seed=0))
+    return Compose(
+        KeyframeGate(period=2), EpisodeSeed(), InstructionParser(max_objects=2),
+        ObjectDetection(SegmentationOracle()), CentroidNoise(3.0, seed=0),
+    )
 
 
 def make_dropout():
-    return Compose(InstructionParser(max_objects=2), ObjectDetection(SegmentationOracle()), DetectorDropout(0.5, seed=0))
+    return Compose(
+        EpisodeSeed(), InstructionParser(max_objects=2), ObjectDetection(SegmentationOracle()),
+        DetectorDropout(0.5, seed=0),
+    )
 
 
 class TestCentroidNoiseBattery(TransformBattery):
     make_transform = staticmethod(make_noise)
     out_keys = [schema.OBJECTS_UV_KEY, schema.OBJECTS_SCORE_KEY]
+    noise_key = schema.OBJECTS_UV_KEY
 
 
 class TestDetectorDropoutBattery(TransformBattery):
     make_transform = staticmethod(make_dropout)
     out_keys = [schema.OBJECTS_UV_KEY, schema.OBJECTS_SOURCE_KEY]
+    noise_key = schema.OBJECTS_SOURCE_KEY
 
 
 def _objects(n, source=1):
+    """``n`` identical detections from ``n`` episodes (episode seeds 0 .. n-1, step 0)."""
     return TensorDict(
-        {"evidence": {"objects": {
-            "uv": torch.full((n, 2, 2), 20.0),
-            "score": torch.full((n, 2), 0.9),
-            "source": torch.tensor([source, 2]).expand(n, 2).clone(),
-        }}},
+        {"evidence": {
+            "objects": {
+                "uv": torch.full((n, 2, 2), 20.0),
+                "score": torch.full((n, 2), 0.9),
+                "source": torch.tensor([source, 2]).expand(n, 2).clone(),
+            },
+            "episode_seed": torch.arange(n)[:, None],
+            "episode_step": torch.zeros(n, 1, dtype=torch.long),
+        }},
         batch_size=[n],
     )
 

@@ -51,7 +51,10 @@ class RobosuiteExpert(ScriptedExpert):
     lower, release (open for ``release_steps``) and retreat upwards. A grasp
     that misses or slips (object more than 5 cm from the grip site while
     lifting or carrying) restarts from the approach. Targets for PickPlace: the
-    centre of the goal compartment; for Stack: the top of the green cube.
+    centre of the goal compartment; for Stack: the top of the green cube. On
+    ``PickPlaceNamed`` the object to move is re-read from the env
+    (``env.target_object``) at every new episode; the other objects are left
+    where they are.
 
     Control is proportional on the grip-site position error (``position_gain``
     times the error in metres, clipped to the action box) and on the
@@ -68,6 +71,14 @@ class RobosuiteExpert(ScriptedExpert):
         hover (float): approach height above the grasp point (m). Default 0.1.
         grasp_steps (int): steps the gripper closes before lifting. Default 12.
         release_steps (int): steps the gripper opens before retreating. Default 8.
+        yaw (str): how the hand turns before grasping: ``"align"`` (default:
+            fingers across the narrowest horizontal side, a turn of up to
+            +-90 degrees), ``"nearest"`` (the same, but for square footprints
+            the smaller of the two quarter-turn choices, at most +-45 degrees)
+            or ``"none"`` (keep the start orientation: no yaw commands; the
+            Lift cube, 4-4.4 cm wide, fits the 8 cm open gripper at any yaw).
+        descend_tol (float): the descent ends (and the grasp starts) within this
+            distance of the grasp point (m). Default 0.006.
         action_key (NestedKey): where to write the action. Default ``"action"``.
 
     Raises:
@@ -94,8 +105,12 @@ class RobosuiteExpert(ScriptedExpert):
         hover: float = 0.1,
         grasp_steps: int = 12,
         release_steps: int = 8,
+        yaw: str = "align",
+        descend_tol: float = 0.006,
         action_key=schema.ACTION_KEY,
     ) -> None:
+        if yaw not in ("align", "nearest", "none"):
+            raise ValueError(f"yaw must be 'align', 'nearest' or 'none', got {yaw!r}.")
         if getattr(env, "robot_name", None) != "Panda":
             raise ValueError(
                 f"RobosuiteExpert drives robot='Panda' only, got robot="
@@ -103,6 +118,8 @@ class RobosuiteExpert(ScriptedExpert):
                 "robot='Panda')."
             )
         super().__init__(env, action_key=action_key)
+        self.yaw = yaw
+        self.descend_tol = float(descend_tol)
         self.position_gain = float(position_gain)
         self.rotation_gain = float(rotation_gain)
         self.hover = float(hover)
@@ -123,19 +140,22 @@ class RobosuiteExpert(ScriptedExpert):
         elif env.task == "Stack":
             self._object = suite.cubeA
             self._base = suite.cubeB
-        else:
-            self._object = next(obj for obj in suite.objects if obj.name == suite.obj_to_use)
-        self._object_body = model.body(self._object.root_body).id
+        else:  # PickPlace: the target may change every episode (PickPlaceNamed)
+            self._object = env.target_object
         self._base_xy = np.asarray(suite.robots[0].base_pos[:2], dtype=np.float64)
         self._source_bin = None
         if env.task.startswith("PickPlace"):
             half = np.asarray(suite.bin_size[:2]) / 2.0
             self._source_bin = (suite.bin1_pos[:2] - half, suite.bin1_pos[:2] + half)
-        self._object_geom = model.geom(self._object.contact_geoms[0]).id
         self.reset()
 
     # -- state machine -----------------------------------------------------
     def reset(self) -> None:
+        if self.env.target_object is not None:
+            self._object = self.env.target_object
+        model = self.env.mj_model
+        self._object_body = model.body(self._object.root_body).id
+        self._object_geom = model.geom(self._object.contact_geoms[0]).id
         self.phase = _APPROACH
         self._phase_steps = 0
         self._target_quat: np.ndarray | None = None
@@ -178,7 +198,12 @@ class RobosuiteExpert(ScriptedExpert):
         candidates = [_wrap(object_yaw - finger_yaw, np.pi)]
         if max(sizes) < 1.25 * min(sizes):
             candidates.append(_wrap(object_yaw + np.pi / 2 - finger_yaw, np.pi))
-        yaw = max(candidates, key=lambda c: self._wall_clearance(centre, finger_yaw + c))
+        if self.yaw == "none":
+            yaw = 0.0
+        elif self.yaw == "nearest":
+            yaw = min(candidates, key=abs)
+        else:
+            yaw = max(candidates, key=lambda c: self._wall_clearance(centre, finger_yaw + c))
         turn = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
         quat = np.zeros(4)
         mujoco.mju_mulQuat(quat, turn, _quat_of(data.site_xmat[self._eef_site]))
@@ -251,7 +276,7 @@ class RobosuiteExpert(ScriptedExpert):
             ):
                 self._set_phase(_DESCEND)
             elif phase == _DESCEND and (
-                np.linalg.norm(error) < 0.006 or self._stalled >= 5 or self._phase_steps > 40
+                np.linalg.norm(error) < self.descend_tol or self._stalled >= 5 or self._phase_steps > 40
             ):
                 self._grasp_z = grasp_z
                 self._hang = grasp_z - bottom

@@ -205,7 +205,9 @@ class G1TabletopExpert(ScriptedExpert):
     the two horizontal distances), then drives its
     grip site through Cartesian waypoints (gripper pointing down, closing axis
     aligned with the object's yaw): above the object, down to it, close, lift,
-    above the bin, down into it, open, up. Each waypoint is approached at most
+    above the bin, down into it, open, up. The place comes from the env's
+    ``place_geometry()``: the bin, or on ``"stack-named"`` the top of the
+    named base (let go 8 mm above it instead of 3 cm above the bin floor). Each waypoint is approached at most
     ``speed`` metres per step; the joint targets come from
     :class:`DampedLeastSquaresIK`, warm-started from the previous targets. The
     other arm holds its initial pose. Reads privileged state from the env.
@@ -299,7 +301,7 @@ class G1TabletopExpert(ScriptedExpert):
         phase = self.PHASES[self._phase]
         obj = env._sim_object_pos()[0]
         half = env.object_half_height(0)
-        tray = env.bin_geometry()
+        tray = env.place_geometry()
         grasp_z = obj[2] + max(0.0, half - 0.025)
         carry_z = tray["top_z"] + 2 * half + 0.06
         above_bin = np.array([*tray["centre"][:2], carry_z])
@@ -314,7 +316,8 @@ class G1TabletopExpert(ScriptedExpert):
         if phase == "carry":
             return above_bin, 1.0
         if phase == "lower":
-            return np.array([*tray["centre"][:2], tray["floor_z"] + half + 0.03]), 1.0
+            release_z = tray["floor_z"] + half + tray["release_gap"]
+            return np.array([*tray["centre"][:2], release_z]), 1.0
         if phase == "open":
             return self._cmd, -1.0
         return np.array([*self._cmd[:2], carry_z + 0.05]), -1.0

@@ -1,0 +1,334 @@
+"""SFT data: a TorchRL replay buffer over the demo storage that yields training samples.
+
+:func:`make_sft_buffer` returns an :class:`SFTDataset`: the
+:class:`~torchrl.data.TensorDictReplayBuffer` of :func:`~talker_rl.data.load_demos`
+(the memory-mapped storage: nothing is loaded into RAM until a row is
+sampled) and a :class:`~torchrl.envs.transforms.Compose` of torchrl transforms
+applied to every sample, so that every ``sample()`` is a batch ready for a
+teacher-forced loss (the transforms run after the buffer's own, because they
+read the storage ``"index"`` that ``TensorDictReplayBuffer.sample`` writes):
+
+1. :class:`~talker_rl.data.DecodeStrings` (already there): instructions and captions back as strings.
+2. :class:`GatherActionChunks`: the action chunk of ``chunk_size`` steps that
+   starts at each sampled step, ``("vla_action", "chunk")`` ``[B, H, A]``, and
+   ``action_is_pad`` ``[B, H]``. Chunks never cross an episode: they are
+   computed once with torchrl's :class:`~torchrl.envs.transforms.ActionChunkTransform`
+   over the action and episode columns only (``N x H x A`` floats; no image is read).
+3. :class:`~torchrl.envs.transforms.ActionTokenizerTransform`: the target
+   bins ``("vla_action", "tokens")`` ``[B, H, A]``.
+4. ``captions="none"`` only: :class:`BlankCaptions` (plain behaviour cloning).
+5. ``augment`` (optional): an image augmentation transform.
+6. ``transforms``: whatever the caller appends, typically
+   :class:`~talker_rl.modules.PromptTransform` (prompt building).
+
+Sampling is uniform with replacement over every demo step and draws from the
+buffer's own ``torch.Generator`` (``generator=``), so saving
+``generator.get_state()`` with a checkpoint and restoring it gives the same
+batches again: resumption is exact.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Literal
+
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+
+from talker_rl import schema
+
+__all__ = [
+    "GatherActionChunks",
+    "BlankCaptions",
+    "SFTDataset",
+    "make_sft_buffer",
+    "storage_column",
+    "has_captions",
+    "teacher_forced_accuracy",
+]
+
+
+def storage_column(buffer, key: NestedKey) -> torch.Tensor:
+    """One column of a replay buffer's storage (``[N, ...]``), read without touching the others.
+
+    Raises:
+        KeyError: when the storage has no such column.
+    """
+    storage = buffer.storage
+    data = getattr(storage, "_storage", None)  # the memory-mapped TensorDict of a TensorStorage
+    length = len(storage)
+    if isinstance(data, TensorDictBase):
+        value = data.get(key, None)
+        if value is None:
+            raise KeyError(f"the demo storage has no column {key!r}; available: {list(data.keys(True, True))}.")
+        return torch.as_tensor(value[:length]).clone()
+    # any other storage: read the rows in bounded chunks
+    parts = [buffer[torch.arange(i, min(i + 4096, length))].get(key) for i in range(0, length, 4096)]
+    return torch.cat(parts)
+
+
+def has_captions(buffer) -> bool:
+    """Whether the demos behind ``buffer`` carry a caption column (they were annotated)."""
+    decode = buffer._transform[0] if len(buffer._transform) else None
+    names = getattr(decode, "vocabularies", {})
+    caption = schema.CAPTION_KEY if isinstance(schema.CAPTION_KEY, str) else "/".join(schema.CAPTION_KEY)
+    return caption in names
+
+
+class GatherActionChunks(Transform):
+    """Write the action chunk starting at each sampled storage row (a replay-buffer transform).
+
+    Args:
+        chunks (Tensor): ``[N, H, A]``, chunk of every storage row.
+        is_pad (Tensor): ``[N, H]``, padded steps past the episode's end.
+
+    Keyword Args:
+        index_key (NestedKey): the sampled storage indices (written by
+            :class:`~torchrl.data.TensorDictReplayBuffer`). Defaults to ``"index"``.
+        chunk_key, is_pad_key (NestedKey): output keys. Default to the torchrl VLA schema keys.
+
+    Raises:
+        ValueError: when the two tables disagree.
+
+    Examples:
+        >>> t = GatherActionChunks(torch.arange(12.).reshape(3, 2, 2), torch.tensor([[0, 0], [0, 1], [1, 1]]).bool())
+        >>> out = t(TensorDict({"index": torch.tensor([1, 0])}, batch_size=[2]))
+        >>> out["vla_action", "chunk"][0].tolist(), out["action_is_pad"][0].tolist()
+        ([[4.0, 5.0], [6.0, 7.0]], [False, True])
+    """
+
+    def __init__(
+        self,
+        chunks: torch.Tensor,
+        is_pad: torch.Tensor,
+        *,
+        index_key: NestedKey = "index",
+        chunk_key: NestedKey = schema.ACTION_CHUNK_KEY,
+        is_pad_key: NestedKey = schema.ACTION_IS_PAD_KEY,
+    ) -> None:
+        if chunks.ndim != 3 or tuple(is_pad.shape) != tuple(chunks.shape[:2]):
+            raise ValueError(
+                f"chunks must be [N, H, A] and is_pad [N, H], got {tuple(chunks.shape)} and {tuple(is_pad.shape)}."
+            )
+        super().__init__(in_keys=[index_key], out_keys=[chunk_key, is_pad_key])
+        self.chunks = chunks
+        self.is_pad = is_pad.bool()
+        self.index_key, self.chunk_key, self.is_pad_key = index_key, chunk_key, is_pad_key
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        index = tensordict.get(self.index_key, None)
+        if index is None:
+            raise KeyError(
+                f"{type(self).__name__}: {self.index_key!r} is missing; sample from a TensorDictReplayBuffer "
+                "(it writes the storage indices) or pass index_key=..."
+            )
+        index = index.long()
+        tensordict.set(self.chunk_key, self.chunks[index])
+        tensordict.set(self.is_pad_key, self.is_pad[index])
+        return tensordict
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+class BlankCaptions(Transform):
+    """Set every caption to ``""`` (plain behaviour cloning on annotated or plain demos).
+
+    Examples:
+        >>> out = BlankCaptions()(TensorDict({}, batch_size=[2]))
+        >>> out.get("caption").tolist()
+        ['', '']
+    """
+
+    def __init__(self, caption_key: NestedKey = schema.CAPTION_KEY) -> None:
+        super().__init__(in_keys=[], out_keys=[caption_key])
+        self.caption_key = caption_key
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        count = int(tensordict.batch_size.numel())
+        blank = NonTensorStack(*[""] * count)
+        tensordict.set(self.caption_key, blank.reshape(tensordict.batch_size) if tensordict.ndim != 1 else blank)
+        return tensordict
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+class SFTDataset:
+    """Training samples drawn from the demo replay buffer, with the SFT transforms applied.
+
+    ``sample()`` draws ``batch_size`` storage rows uniformly with replacement
+    from :attr:`buffer` (the :class:`~torchrl.data.TensorDictReplayBuffer` of
+    :func:`~talker_rl.data.load_demos`, which writes the storage ``"index"``
+    of every row) and applies :attr:`transform` (a
+    :class:`~torchrl.envs.transforms.Compose`: chunk gathering, tokenisation,
+    caption blanking, augmentation, caller transforms). ``rows(index)`` does
+    the same for given rows (full passes over the data).
+
+    Built by :func:`make_sft_buffer`; attributes: ``buffer``, ``transform``,
+    ``generator`` (the sampler's RNG: save ``generator.get_state()`` for an
+    exact resume), ``action_dim``, ``state_dim``, ``has_captions``.
+    """
+
+    def __init__(self, buffer, transform, *, generator, action_dim: int, state_dim: int | None, has_captions: bool):
+        self.buffer = buffer
+        self.transform = transform
+        self.generator = generator
+        self.action_dim = int(action_dim)
+        self.state_dim = state_dim
+        self.has_captions = bool(has_captions)
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    def sample(self) -> TensorDictBase:
+        """One training batch ``[batch_size]``."""
+        return self.transform(self.buffer.sample())
+
+    def rows(self, index: torch.Tensor) -> TensorDictBase:
+        """The training samples of storage rows ``index`` ``[n]``."""
+        data = self.buffer[index]
+        data.set("index", torch.as_tensor(index))
+        return self.transform(data)
+
+
+def make_sft_buffer(
+    demos: str | Path,
+    *,
+    chunk_size: int,
+    action_tokenizer,
+    batch_size: int,
+    generator: torch.Generator | None = None,
+    captions: Literal["demos", "none"] = "demos",
+    augment: Transform | None = None,
+    transforms: Sequence[Transform] = (),
+) -> SFTDataset:
+    """The SFT dataset over a demo directory's replay buffer (see the module docstring).
+
+    Args:
+        demos: a directory written by ``talker-rl collect`` or :func:`~talker_rl.data.annotate_demos`.
+
+    Keyword Args:
+        chunk_size (int): actions per training target ``H``.
+        action_tokenizer (UniformActionTokenizer): bins of the targets (the policy's).
+        batch_size (int): rows per ``sample()``.
+        generator (torch.Generator, optional): the sampler's RNG (exact resume:
+            save its state). Defaults to a fresh generator seeded with 0.
+        captions (str): ``"demos"``: the demos' captions (annotated demos
+            required, see Raises); ``"none"``: every caption ``""`` (plain BC).
+        augment (Transform, optional): image augmentation applied to every sample.
+        transforms (sequence of Transform): appended last (e.g. ``PromptTransform``).
+
+    Returns:
+        An :class:`SFTDataset`.
+
+    Raises:
+        FileNotFoundError, RuntimeError: from :func:`~talker_rl.data.load_demos`.
+        ValueError: for ``chunk_size < 1``, ``batch_size < 1``, an action
+            tokenizer whose ``action_dim`` differs from the demos', or
+            ``captions="demos"`` on demos without captions.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl.data.vla import UniformActionTokenizer
+        >>> from talker_rl.scripts.collect import CollectConfig, collect
+        >>> root = tempfile.mkdtemp()
+        >>> _ = collect(CollectConfig(env="testing:point", episodes=2, out=root, image_size=32, logger="none",
+        ...                           videos=0), progress=False)
+        >>> data = make_sft_buffer(root, chunk_size=4, captions="none", batch_size=3,
+        ...                        action_tokenizer=UniformActionTokenizer(256, low=-1.0, high=1.0, action_dim=4))
+        >>> batch = data.sample()
+        >>> batch["vla_action", "tokens"].shape, batch["action_is_pad"].shape, batch.get("caption").tolist()
+        (torch.Size([3, 4, 4]), torch.Size([3, 4]), ['', '', ''])
+    """
+    from torchrl.envs.transforms import ActionChunkTransform, ActionTokenizerTransform, Compose
+
+    from talker_rl.data._demos import EPISODE_KEY, load_demos
+
+    if int(chunk_size) < 1 or int(batch_size) < 1:
+        raise ValueError(f"chunk_size and batch_size must be >= 1, got {chunk_size} and {batch_size}.")
+    if captions not in ("demos", "none"):
+        raise ValueError(f"Unknown captions {captions!r}. Available: ['demos', 'none'].")
+    buffer = load_demos(demos, batch_size=int(batch_size))
+    captioned = has_captions(buffer)
+    if captions == "demos" and not captioned:
+        raise ValueError(
+            f"the demos in {str(demos)!r} have no captions, so an In-Context policy would silently train as plain "
+            "behaviour cloning. Annotate them first (`talker-rl data-engine --demos DIR --write-to OUT`, or "
+            "talker_rl.data.annotate_demos) and train on OUT, or pass captions='none' (train-sft --evidence none) "
+            "to train plain BC on purpose."
+        )
+    actions = storage_column(buffer, schema.ACTION_KEY).float()
+    episodes = storage_column(buffer, EPISODE_KEY).reshape(-1)
+    try:
+        state_dim = int(storage_column(buffer, schema.STATE_KEY).shape[-1])
+    except KeyError:
+        state_dim = None
+    dim = getattr(action_tokenizer, "action_dim", None)
+    if dim is not None and int(dim) != actions.shape[-1]:
+        raise ValueError(
+            f"the action tokenizer has action_dim={dim} but the demos' actions have {actions.shape[-1]} dimensions; "
+            "build it with the demos' action size."
+        )
+    steps = actions.shape[0]
+    # an episode ends where the next row belongs to another one: chunks stop there
+    done = torch.ones(steps, 1, dtype=torch.bool)
+    done[:-1, 0] = episodes[1:] != episodes[:-1]
+    chunked = ActionChunkTransform(int(chunk_size))(
+        TensorDict({schema.ACTION_KEY: actions, ("next", "done"): done}, batch_size=[steps])
+    )
+    parts = [
+        GatherActionChunks(chunked.get(schema.ACTION_CHUNK_KEY), chunked.get(schema.ACTION_IS_PAD_KEY)),
+        ActionTokenizerTransform(action_tokenizer, in_key=schema.ACTION_CHUNK_KEY, out_key=schema.ACTION_TOKENS_KEY),
+    ]
+    if captions == "none":
+        parts.append(BlankCaptions())
+    if augment is not None:
+        parts.append(augment)
+    parts += list(transforms)
+    generator = generator if generator is not None else torch.Generator().manual_seed(0)
+    buffer.set_rng(generator)
+    return SFTDataset(
+        buffer, Compose(*parts), generator=generator, action_dim=actions.shape[-1], state_dim=state_dim,
+        has_captions=captioned,
+    )
+
+
+@torch.no_grad()
+def teacher_forced_accuracy(policy, loss_fn, dataset, *, batch_size: int) -> dict:
+    """Loss and action-token accuracy over every row of an :class:`SFTDataset` (teacher-forced, no sampling).
+
+    Args:
+        policy (nn.Module): the trained module (put in eval mode for the pass).
+        loss_fn: a :class:`~talker_rl.objectives.MaskedBCLoss` (``reduction="mean"``) over it.
+        dataset (SFTDataset): the rows.
+
+    Keyword Args:
+        batch_size (int): rows per pass.
+
+    Returns:
+        ``{"action_accuracy"}`` over the action tokens and ``{"loss_action"}``
+        over the action tokens and separators.
+    """
+    was_training = policy.training
+    policy.eval()
+    steps = len(dataset)
+    correct = actions = nll = supervised = 0.0
+    for start in range(0, steps, batch_size):
+        rows = torch.arange(start, min(start + batch_size, steps))
+        out = loss_fn(dataset.rows(rows))
+        count = float(out["num_action_tokens"])  # action tokens + one separator per row
+        nll += float(out["loss_action"]) * count
+        supervised += count
+        correct += float(out["action_accuracy"]) * (count - rows.numel())
+        actions += count - rows.numel()
+    policy.train(was_training)
+    return {"action_accuracy": correct / max(actions, 1.0), "loss_action": nll / max(supervised, 1.0)}

@@ -1,0 +1,286 @@
+"""Evaluate a checkpoint over seeded episodes: the protocol of ``talker-rl eval`` as a library function.
+
+Protocol (every option is an argument of :func:`evaluate`):
+    * Episode ``i`` of a task is played with env seed ``seed + i``; the
+      default ``seed`` (10000) is held out from the demo seeds ``0 .. N-1``
+      of ``talker-rl collect``. ``num_envs`` workers play the episodes in
+      waves (:func:`~talker_rl.evaluation.run_episodes`); the episodes and
+      their outcomes do not depend on ``num_envs``.
+    * ``episodes`` per task (``env`` may list several tasks, comma-separated);
+      ``max_steps`` policy steps per episode (0: the env's horizon), after
+      ``wait_steps`` no-op steps (zero actions clamped to the action bounds,
+      not counted, as in the LIBERO protocol of OpenVLA-OFT) during which the
+      tools still run.
+    * The policy decides every ``replan_every`` steps (0: its whole chunk);
+      the chunk is executed open loop by :class:`~talker_rl.transforms.ChunkExecution`.
+    * Actions are greedy, so the same checkpoint, env and seeds give the same episodes.
+    * Evidence (``evidence="auto"``) comes from the checkpoint's evidence
+      record (``evidence.json``, written by train-sft): an In-Context policy
+      sees the pipeline, keyframe gate and caption renderer of its training
+      annotation online; a BC policy sees empty captions; a Gen-CoT policy
+      writes its own evidence and no tool runs. A checkpoint without the
+      record raises unless ``evidence="none"`` (empty captions).
+
+Results (returned, and ``<out>/results.json``): per episode ``task``,
+``episode``, ``seed``, ``success``, ``steps`` (policy steps), ``decisions``,
+``decisions_with_evidence`` (decisions whose prompt held a non-empty caption,
+or whose policy wrote evidence), ``tool_calls`` (per tool, wait steps
+included) and ``timing`` (``decision_ms``: mean policy forward per decision,
+warm-up excluded; ``step_ms``: mean env step including the tools); per task
+the statistics of :func:`~talker_rl.evaluation.summarize_task`, and
+``"table"``, the Markdown summary table.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Literal
+
+__all__ = ["evaluate", "caption_mode"]
+
+
+def caption_mode(kind: str | None, evidence: str, record_evidence: dict | None, *, path: str = "") -> str:
+    """Where the captions come from: ``"pipeline"``, ``"empty"`` or ``"generate"``.
+
+    Raises:
+        ValueError: for a checkpoint without evidence record under ``"auto"``
+            / ``"pipeline"``, or ``"pipeline"`` for a policy trained without evidence.
+
+    Examples:
+        >>> caption_mode("in-context", "auto", {"period": 10}), caption_mode("bc", "auto", None)
+        ('pipeline', 'empty')
+    """
+    if evidence not in ("auto", "pipeline", "none"):
+        raise ValueError(f"Unknown evidence {evidence!r}. Available: ['auto', 'pipeline', 'none'].")
+    if kind == "gen-cot":
+        return "generate"
+    if evidence == "none":
+        return "empty"
+    if kind is None:
+        raise ValueError(
+            f"checkpoint {path!r} has no evidence config (evidence.json, written by `talker-rl train-sft`), so the "
+            "evaluation cannot know which evidence it was trained with. Re-train it with train-sft, or pass "
+            "--evidence none to evaluate it with empty captions."
+        )
+    if kind == "bc":
+        if evidence == "pipeline":
+            raise ValueError(
+                "evidence='pipeline' needs the evidence config of an In-Context policy, but this checkpoint was "
+                "trained without evidence (BC); use --evidence none or auto."
+            )
+        return "empty"
+    if record_evidence is None:
+        raise ValueError(f"the evidence record of {path!r} holds no evidence config; re-run train-sft.")
+    return "pipeline"
+
+
+def _check_compatible(loaded: dict, env, env_name: str) -> None:
+    from talker_rl import schema
+
+    policy = loaded["policy"]
+    action_dim = int(env.action_spec.shape[-1])
+    if policy.action_dim != action_dim:
+        raise ValueError(
+            f"the policy's action_dim={policy.action_dim} does not match env {env_name!r} (action dim {action_dim}). "
+            f"Evaluate a checkpoint trained on demos of {env_name!r}"
+            + (f" (this one was trained on {loaded['env']!r})." if loaded.get("env") else ".")
+        )
+    if policy.state_dim is not None:
+        state_dim = int(env.observation_spec[schema.STATE_KEY].shape[-1])
+        if state_dim != policy.state_dim:
+            raise ValueError(
+                f"the policy's state_dim={policy.state_dim} does not match env {env_name!r} (state dim {state_dim}). "
+                "Evaluate a checkpoint trained on this env's demos."
+            )
+    trained = loaded.get("image_size")
+    actual = [int(s) for s in env.observation_spec[schema.IMAGE_KEY].shape[-2:]]
+    if trained is not None and list(trained) != actual:
+        raise ValueError(
+            f"the policy was trained on {trained[0]}x{trained[1]} images but env {env_name!r} renders "
+            f"{actual[0]}x{actual[1]}; pass --image-size {trained[0]} (or 0 to use the training size)."
+        )
+
+
+def evaluate(
+    checkpoint: str | Path,
+    *,
+    env: str = "",
+    episodes: int = 10,
+    seed: int = 10000,
+    max_steps: int = 0,
+    wait_steps: int = 0,
+    replan_every: int = 0,
+    evidence: Literal["auto", "pipeline", "none"] = "auto",
+    image_size: int = 0,
+    num_envs: int = 1,
+    videos: int = 0,
+    video_scale: int = 3,
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Evaluate a checkpoint over seeded episodes of one or more tasks (see the module docstring).
+
+    Args:
+        checkpoint: see :func:`~talker_rl.evaluation.load_policy`.
+
+    Keyword Args:
+        env (str): env name(s), comma-separated (default: the training env of the evidence record).
+        episodes (int): episodes per task. Default 10.
+        seed (int): base seed; episode ``i`` uses ``seed + i``. Default 10000.
+        max_steps (int): policy steps per episode (0: the env's horizon).
+        wait_steps (int): no-op steps first, not counted.
+        replan_every (int): steps between decisions (0: the whole chunk).
+        evidence (str): ``"auto"``, ``"pipeline"`` or ``"none"`` (see the protocol).
+        image_size (int): camera size (0: the training size).
+        num_envs (int): env workers (``SerialEnv``); results do not depend on it.
+        videos (int): episodes per task saved as overlay MP4s (needs ``out``).
+        video_scale (int): frame upscaling of the videos.
+        out (str | Path, optional): write ``results.json`` and ``videos/`` here.
+        progress (bool): tqdm bar per task.
+
+    Returns:
+        ``{"checkpoint", "kind", "protocol", "tasks", "episodes", "table", "videos", "seconds"}``.
+
+    Raises:
+        FileNotFoundError: for a missing checkpoint.
+        ValueError: for a corrupt checkpoint, a checkpoint without evidence
+            config (unless ``evidence="none"``), an unknown env name, a policy
+            whose action dim, state dim or image size does not match the env,
+            ``replan_every`` above the policy's ``chunk_size``, or ``num_envs < 1``.
+
+    Examples:
+        >>> results = evaluate("runs/quickstart/in-context", env="robosuite:Lift", episodes=2)  # doctest: +SKIP
+        >>> results["tasks"]["robosuite:Lift"]["ci95"]  # doctest: +SKIP
+        [0.342, 1.0]
+    """
+    from tqdm.auto import tqdm
+
+    from talker_rl.data import build_evidence
+    from talker_rl.envs import available_envs, make_env
+    from talker_rl.evaluation._checkpoint import load_policy
+    from talker_rl.evaluation._rollout import EvalPolicy, make_eval_env, run_episodes
+    from talker_rl.evaluation._stats import format_summary_table, summarize_task
+
+    start_time = time.perf_counter()
+    for name, value, low in (("episodes", episodes, 1), ("num_envs", num_envs, 1)):
+        if int(value) < low:
+            raise ValueError(f"{name} must be >= {low}, got {value}.")
+    loaded = load_policy(checkpoint)
+    names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
+    if not names:
+        raise ValueError(
+            "env must be set: the checkpoint does not record its training env; pass --env NAME (see `talker-rl envs`)."
+        )
+    known = available_envs()
+    for name in names:
+        if name not in known:
+            raise ValueError(f"Unknown env name {name!r}. Available: {known}.")
+    mode = caption_mode(loaded["kind"], evidence, loaded.get("evidence"), path=loaded["path"])
+    policy = loaded["policy"]
+    if int(replan_every) > policy.chunk_size:
+        raise ValueError(
+            f"replan_every={replan_every} exceeds the policy's chunk_size={policy.chunk_size}: a chunk holds only "
+            f"{policy.chunk_size} actions; use --replan-every between 1 and {policy.chunk_size} (0: the whole chunk)."
+        )
+    trained_size = loaded.get("image_size")
+    size = int(image_size) or (tuple(trained_size) if trained_size else 0)
+    execute = int(replan_every) or policy.chunk_size
+    out = None if out is None else Path(out)
+    protocol = {
+        "episodes_per_task": int(episodes),
+        "seeds": f"{int(seed)} + i, i < {int(episodes)}",
+        "max_steps": int(max_steps),
+        "wait_steps": int(wait_steps),
+        "replan_every": execute,
+        "chunk_size": policy.chunk_size,
+        "caption_mode": mode,
+        "annotation": loaded.get("evidence") if mode == "pipeline" else None,
+        "decision_every": execute if mode == "pipeline" else None,
+        "image_size": list(size) if isinstance(size, tuple) else (size or None),
+        "num_envs": int(num_envs),
+        "greedy": True,
+    }
+    wrapped = EvalPolicy(policy, caption_mode=mode, execute=execute)
+    # keyframes fall on this run's decisions: the gate counts the actions executed per decision
+    evidence_config = None
+    if mode == "pipeline":
+        recorded = loaded["evidence"]
+        recorded = recorded.to_dict() if hasattr(recorded, "to_dict") else dict(recorded)
+        evidence_config = {**recorded, "decision_every": execute}
+    tasks: dict[str, dict] = {}
+    records: list[dict] = []
+    video_paths: list[str] = []
+    for name in names:
+        facts: dict = {}
+
+        def make_base(name=name, facts=facts):
+            base = make_env(name, **({"image_size": size} if size else {}))
+            if not facts:  # the first env built (SerialEnv's metadata env): check it and fix the horizon
+                try:
+                    _check_compatible(loaded, base, name)
+                except ValueError:
+                    base.close()
+                    raise
+                facts["horizon"] = int(max_steps) or base.max_episode_steps
+            base.max_episode_steps = facts["horizon"] + int(wait_steps)
+            return base
+
+        want_videos = out is not None and int(videos) > 0
+        batched, workers = make_eval_env(
+            make_base, num_envs=min(int(num_envs), int(episodes)),
+            evidence=(lambda: build_evidence(evidence_config)) if mode == "pipeline" else None,
+            record=want_videos,
+        )
+        bar = tqdm(total=int(episodes), desc=f"eval {name}", unit="episode", disable=not progress)
+
+        def save_video(index, worker, name=name):
+            if not want_videos or index >= min(int(videos), int(episodes)):
+                return
+            from tensordict import LazyStackedTensorDict
+
+            from talker_rl import schema
+            from talker_rl.evaluation._rollout import StepRecorder
+            from talker_rl.viz._overlay import write_overlay_video
+
+            recorder = next(t for t in worker.transform if isinstance(t, StepRecorder))
+            steps = recorder.steps[int(wait_steps):]
+            if not steps:
+                return
+            captions = [str(getattr(s.get(schema.CAPTION_KEY, ""), "data", s.get(schema.CAPTION_KEY, "")))
+                        if mode == "pipeline" else "" for s in steps]
+            success = bool(recorder.final.get(schema.SUCCESS_KEY).any()) or any(
+                bool(s.get(schema.SUCCESS_KEY).any()) for s in steps[1:])
+            path = out / "videos" / f"{name.replace(':', '-')}_ep{index:03d}_seed{int(seed) + index}.mp4"
+            write_overlay_video(
+                LazyStackedTensorDict.lazy_stack(steps), path, captions=captions, success=success,
+                final_image=recorder.final.get(schema.IMAGE_KEY).clone(), scale=video_scale,
+            )
+            video_paths.append(str(path))
+
+        try:
+            rows = run_episodes(
+                batched, workers, wrapped, seeds=[int(seed) + i for i in range(int(episodes))],
+                max_steps=facts["horizon"],
+                wait_steps=int(wait_steps), progress=lambda row: bar.update(1), on_episode=save_video,
+            )
+        finally:
+            bar.close()
+            batched.close()
+        rows = [{"task": name, "episode": i, **row} for i, row in enumerate(rows)]
+        tasks[name] = summarize_task(rows)
+        records += rows
+    results = {
+        "checkpoint": loaded["path"],
+        "kind": loaded["kind"],
+        "protocol": protocol,
+        "tasks": tasks,
+        "episodes": records,
+        "table": format_summary_table(tasks),
+        "videos": video_paths,
+        "seconds": time.perf_counter() - start_time,
+    }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(results, indent=1))
+    return results

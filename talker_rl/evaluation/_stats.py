@@ -1,0 +1,103 @@
+"""Evaluation statistics: success-rate intervals, per-task summaries and the summary table."""
+from __future__ import annotations
+
+import math
+
+__all__ = ["wilson_interval", "summarize_task", "format_summary_table"]
+
+_Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, trials: int, *, z: float = _Z95) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95 % for the default ``z``).
+
+    Args:
+        successes (int): successful episodes.
+        trials (int): episodes.
+
+    Keyword Args:
+        z (float): normal quantile. Default 1.96 (95 %).
+
+    Raises:
+        ValueError: unless ``0 <= successes <= trials`` and ``trials >= 1``.
+
+    Examples:
+        >>> [round(x, 3) for x in wilson_interval(5, 10)]
+        [0.237, 0.763]
+        >>> [round(x, 3) for x in wilson_interval(0, 10)]
+        [0.0, 0.278]
+    """
+    if trials < 1 or not 0 <= successes <= trials:
+        raise ValueError(f"need trials >= 1 and 0 <= successes <= trials, got successes={successes}, trials={trials}.")
+    p = successes / trials
+    denom = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    # the bounds are exactly 0 and 1 at the extremes (rounding would give 1 - 1e-16)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
+
+
+def summarize_task(rows: list[dict]) -> dict:
+    """Per-task statistics of episode rows (``success``, ``steps``, ``decisions``,
+    ``decisions_with_evidence``, ``tool_calls``, ``timing``).
+
+    Returns:
+        ``{"episodes", "successes", "success_rate", "ci95", "mean_steps",
+        "mean_decisions", "mean_decisions_with_evidence", "mean_tool_calls",
+        "decision_ms", "step_ms"}``.
+
+    Raises:
+        ValueError: for no rows.
+
+    Examples:
+        >>> row = {"success": True, "steps": 10, "decisions": 3, "decisions_with_evidence": 1,
+        ...        "tool_calls": {"depth": 2}, "timing": {"decision_ms": 5.0, "step_ms": 1.0}}
+        >>> summarize_task([row, {**row, "success": False}])["success_rate"]
+        0.5
+    """
+    if not rows:
+        raise ValueError("summarize_task needs at least one episode row.")
+    n = len(rows)
+    successes = sum(bool(r["success"]) for r in rows)
+    low, high = wilson_interval(successes, n)
+    return {
+        "episodes": n,
+        "successes": successes,
+        "success_rate": successes / n,
+        "ci95": [low, high],
+        "mean_steps": sum(r["steps"] for r in rows) / n,
+        "mean_decisions": sum(r["decisions"] for r in rows) / n,
+        "mean_decisions_with_evidence": sum(r["decisions_with_evidence"] for r in rows) / n,
+        "mean_tool_calls": sum(sum(r["tool_calls"].values()) for r in rows) / n,
+        "decision_ms": sum(r["timing"]["decision_ms"] for r in rows) / n,
+        "step_ms": sum(r["timing"]["step_ms"] for r in rows) / n,
+    }
+
+
+def format_summary_table(tasks: dict[str, dict], *, label: str = "") -> str:
+    """A Markdown table of per-task summaries (:func:`summarize_task`).
+
+    Examples:
+        >>> task = {"episodes": 10, "successes": 5, "success_rate": 0.5, "ci95": [0.237, 0.763], "mean_steps": 90.0,
+        ...         "mean_decisions": 12.0, "mean_decisions_with_evidence": 3.0, "mean_tool_calls": 12.0,
+        ...         "decision_ms": 20.0, "step_ms": 50.0}
+        >>> print(format_summary_table({"robosuite:Lift": task}).splitlines()[2])
+        | robosuite:Lift | 5/10 | 50 % [24, 76] | 90.0 | 12.0 | 3.0 | 12.0 | 20.0 | 50.0 |
+    """
+    head = "| " + ("policy | " if label else "") + (
+        "task | successes | success rate [95 % CI] | mean steps | decisions | decisions with evidence "
+        "| tool calls | decision ms | step ms |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, t in tasks.items():
+        low, high = t["ci95"]
+        lines.append(
+            "| " + (f"{label} | " if label else "")
+            + f"{name} | {t['successes']}/{t['episodes']} | {100 * t['success_rate']:.0f} % [{100 * low:.0f}, "
+            f"{100 * high:.0f}] | {t['mean_steps']:.1f} | {t['mean_decisions']:.1f} | "
+            f"{t['mean_decisions_with_evidence']:.1f} | {t['mean_tool_calls']:.1f} | {t['decision_ms']:.1f} | "
+            f"{t['step_ms']:.1f} |"
+        )
+    return "\n".join(lines)

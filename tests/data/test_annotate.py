@@ -1,0 +1,74 @@
+"""annotate_demos / data-engine --write-to: captioned demos + the complete evidence config, trainable as is."""
+import json
+
+import pytest
+
+from talker_rl import schema
+from talker_rl.cli import main
+from talker_rl.data import ANNOTATION_FILE, EvidenceConfig, annotate_demos, load_episode, read_annotation, read_manifest
+from talker_rl.scripts.collect import CollectConfig, collect
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect(CollectConfig(env="testing:point", episodes=2, out=str(out), image_size=32, logger="none", videos=0),
+            progress=False)
+    return out
+
+
+def test_write_to_records_every_evidence_field(demos, tmp_path, capsys):
+    target = tmp_path / "captioned"
+    assert main(["data-engine", "--demos", str(demos), "--write-to", str(target), "--period", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert "Annotated keyframes" in printed  # the table before the JSON summary
+    stored = json.loads((target / ANNOTATION_FILE).read_text())
+    assert stored == EvidenceConfig(period=3).to_dict()  # complete: every field, not only the overrides
+    assert read_annotation(target) == EvidenceConfig(period=3)
+    assert read_manifest(target)["episodes"] == read_manifest(demos)["episodes"]
+    captions = list(load_episode(target, 0)[schema.CAPTION_KEY])
+    assert captions[0].startswith("<spatial>") and "" in captions
+    assert read_annotation(demos) is None  # the source is untouched
+
+
+def test_write_to_output_trains_in_context_with_no_other_step(demos, tmp_path):
+    from talker_rl.evaluation import find_policy_dir, read_evidence_record
+
+    target = tmp_path / "captioned"
+    main(["data-engine", "--demos", str(demos), "--write-to", str(target), "--period", "4"])
+    out = tmp_path / "run"
+    assert main(["train-sft", "--demos", str(target), "--out", str(out), "--steps", "2", "--batch-size", "4",
+                 "--chunk-size", "2", "--hidden-size", "32", "--num-layers", "1", "--num-heads", "2",
+                 "--image-patch-size", "4", "--image-grid-size", "2", "--logger", "none", "--threads", "1"]) == 0
+    record = read_evidence_record(out / "policy")
+    assert record["kind"] == "in-context" and record["evidence"] == EvidenceConfig(period=4).to_dict()
+    assert read_evidence_record(find_policy_dir(out / "checkpoints" / "step-000000000002")) == record
+
+
+def test_statistics_only_and_bad_input(demos, tmp_path):
+    summary = annotate_demos(demos, None, {"period": 2}, episodes=1)
+    assert summary["episodes"] == 1 and summary["target"] is None and summary["evidence"]["period"] == 2
+    with pytest.raises(ValueError, match=r"unknown evidence config fields \['periods'\]"):
+        annotate_demos(demos, tmp_path / "x", {"periods": 2})
+    with pytest.raises(ValueError, match="period must be >= 0"):
+        EvidenceConfig(period=-1)
+    with pytest.raises(ValueError, match=r"Unknown backend 'gpu'. Available: \['oracle', 'hf'\]"):
+        EvidenceConfig(backend="gpu")
+    with pytest.raises(ValueError, match="target must differ from source"):
+        annotate_demos(demos, demos, {})
+    with pytest.raises(FileNotFoundError, match="is not a demo directory"):
+        annotate_demos(tmp_path / "nothing", tmp_path / "y", {})
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / ANNOTATION_FILE).write_text("{ broken")
+    with pytest.raises(ValueError, match="is corrupt"):
+        read_annotation(tmp_path / "bad")
+
+
+def test_keyframes_fall_on_decision_steps(demos, tmp_path):
+    annotate_demos(demos, tmp_path / "h2", {"decision_every": 2, "period": 1})
+    for record in read_manifest(tmp_path / "h2")["episodes"]:
+        captions = list(load_episode(tmp_path / "h2", record["index"])[schema.CAPTION_KEY])
+        assert all(not c for c in captions[1::2])  # odd steps are inside a chunk: nothing injected
+        assert all(c.startswith("<spatial>") for c in captions[0::2])  # period 1: every decision
+    with pytest.raises(ValueError, match="decision_every must be >= 1"):
+        EvidenceConfig(decision_every=0)
