@@ -206,11 +206,12 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     seconds["collect"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
-    # keyframes on decisions (every chunk_size steps), the period counted in decisions; between
-    # decisions the demos carry the last caption, as a decision's prompt does until the next one
+    # keyframes on decisions (every chunk_size steps, the period counted in decisions), so that every
+    # keyframe's caption is read by a decision at evaluation; captions stay empty between keyframes
+    # (short prompts: carrying them to every row makes In-Context training 2.5x slower)
     annotation = EvidenceConfig(
         backend="oracle", period=max(1, config.period // config.chunk_size), decision_every=config.chunk_size,
-        non_keyframe="carry", seed=config.seed, invalid="abstain",
+        seed=config.seed, invalid="abstain",
     )
     engine = annotate_demos(demos, out / "demos-annotated", annotation)
     (out / "data_engine.json").write_text(json.dumps(engine, indent=1, default=str))

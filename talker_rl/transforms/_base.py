@@ -58,7 +58,7 @@ def _key_str(key: NestedKey) -> str:
 
 def _require(transform: Transform, td: TensorDictBase, key: NestedKey, arg: str):
     """``td.get(key)`` or a KeyError naming the transform, the key and the argument."""
-    value = td.get(key, None)
+    value = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
     if value is None:
         raise KeyError(
             f"{type(transform).__name__}: required key {_key_str(key)} is not in the "
@@ -187,45 +187,95 @@ def _node(td: TensorDictBase, parent: tuple):
     """The plain sub-TensorDict at ``parent`` (``td`` for the root), or None."""
     if not parent:
         return td
+    if type(td) is TensorDict:  # walk the plain entry dicts (what TensorDict.get does)
+        node = td
+        for part in parent:
+            node = node._tensordict.get(part, None)
+            if type(node) is not TensorDict:
+                return None
+        return node
     node = td.get(parent, None)
     return node if type(node) is TensorDict else None
 
 
+def _create_node(td: TensorDictBase, parent: tuple):
+    """``_node(td, parent)``, creating the missing sub-TensorDicts as a nested-key
+    ``TensorDict.set`` does (``empty()`` of the parent: its batch size, device and
+    names); None where that is not a plain, unlocked TensorDict path."""
+    node = td
+    for part in parent:
+        if type(node) is not TensorDict or node._is_locked:
+            return None
+        child = node._tensordict.get(part, None)
+        if child is None:
+            child = node._create_nested_str(part)
+        node = child
+    return node if type(node) is TensorDict else None
+
+
 def _get_many(td: TensorDictBase | None, keys) -> list:
-    """``[td.get(key, None) for key in keys]``, looking each parent up once."""
+    """``[td.get(key, None) for key in keys]``, looking each parent up once.
+
+    On a plain ``TensorDict`` node a leaf is read from its entry dict, which is
+    what ``TensorDict.get`` returns for a str key (without its key parsing: this
+    runs several times on every env step)."""
     if td is None:
         return [None] * len(keys)
     nodes: dict = {}
     out = []
     for key in keys:
         parent, leaf = _split_key(key)
-        if parent not in nodes:
-            nodes[parent] = _node(td, parent)
-        node = nodes[parent]
-        out.append(td.get(key, None) if node is None else node.get(leaf, None))
+        if parent in nodes:
+            node = nodes[parent]
+        else:
+            node = nodes[parent] = _node(td, parent)
+        if node is None:
+            out.append(td.get(key, None))
+        elif type(node) is TensorDict:
+            out.append(node._tensordict.get(leaf, None))
+        else:
+            out.append(node.get(leaf, None))
     return out
 
 
-def _set_many(td: TensorDictBase, items) -> TensorDictBase:
+def _set_many(td: TensorDictBase, items, *, validated: bool = False) -> TensorDictBase:
     """``td.set(key, value)`` for each item, setting leaves on their parent node
-    (a nested-key set costs about twice as much; this runs on every env step)."""
+    (a nested-key set costs about twice as much; this runs on every env step).
+
+    ``validated=True`` is for values that already satisfy ``td``'s batch size and
+    device (entries read from a TensorDict of the same batch size and device, or
+    tensors built as ``[*td.batch_size, ...]`` on ``td.device``): on an unlocked
+    plain ``TensorDict`` node they are stored as ``TensorDict.set`` would store them,
+    without its per-value validation, which on a fast env costs more than the rest
+    of a step without keyframe."""
     nodes: dict = {}
     for key, value in items:
         parent, leaf = _split_key(key)
         node = nodes.get(parent)
         if node is None:
             node = nodes[parent] = _node(td, parent)
+        if node is None and validated:
+            node = nodes[parent] = _create_node(td, parent)
         if node is None:
             td.set(key, value)
             nodes[parent] = _node(td, parent)
+        elif validated and type(node) is TensorDict and not node._is_locked:
+            node._tensordict[leaf] = value
         else:
             node.set(leaf, value)
     return td
 
 
+def _same_layout(td: TensorDictBase | None, other: TensorDictBase) -> bool:
+    """Entries of ``td`` can be stored in ``other`` without validation (same batch, device)."""
+    return td is not None and td.batch_size == other.batch_size and td.device == other.device
+
+
 def _rows(td: TensorDictBase, key: NestedKey, rows: torch.Tensor) -> torch.Tensor:
     """The given flat rows of a tensor entry, ``[len(rows), *tail]``."""
-    value = td.get(key)
+    value = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
+    if value is None:
+        value = td.get(key)  # TensorDict's own error for a missing key
     tail = value.shape[td.batch_dims :]
     return value.reshape(-1, *tail)[rows.to(value.device)]
 
@@ -567,7 +617,10 @@ class _KeyframeToolTransform(_EvidenceTransform):
         carry_any = bool(carry.any())
         all_carry = carry_any and bool(carry.all())
         previous_values = _get_many(prev, [*fields, *self._string_fields()]) if carry_any else None
+        # tensors built here as [*B, *shape] on td's device (or carried from a TensorDict of
+        # the same batch and device) need no validation; strings go through TensorDict.set
         items = []
+        string_items = []
         for i, (key, (shape, dtype, fill)) in enumerate(fields.items()):
             if every_row:
                 value = tensors[key].to(dtype)
@@ -593,7 +646,7 @@ class _KeyframeToolTransform(_EvidenceTransform):
             else:
                 previous = previous_values[len(fields) + i] if previous_values is not None else None
                 if all_carry and previous is not None:
-                    items.append((key, previous))
+                    string_items.append((key, previous))
                     continue
                 old = _flat_strings(previous, batch_shape) if previous is not None else None
                 if old is not None and len(old) != n:
@@ -603,9 +656,12 @@ class _KeyframeToolTransform(_EvidenceTransform):
                 out = [old[r] if (old is not None and carried[r]) else empty for r in range(n)]
                 for j, row in enumerate(rows.tolist()):
                     out[row] = strings[key][j]
-            items.append((key, _string_stack(out, batch_shape)))
+            string_items.append((key, _string_stack(out, batch_shape)))
         if self.tool_slots:
             slots = list(self.tool_slots)
+            # consecutive slots (each tool transform owns one): a basic slice, cheaper than
+            # indexing with a list, the same elements
+            cols = slice(slots[0], slots[-1] + 1) if slots == list(range(slots[0], slots[-1] + 1)) else slots
             width = len(schema.TOOL_NAMES)
             # counters count the whole episode (carried evidence or not); each slot is owned
             # by one transform: the others' slots are kept as found
@@ -621,17 +677,18 @@ class _KeyframeToolTransform(_EvidenceTransform):
                     base = torch.where(fresh[:, None], torch.zeros_like(base), base)
                 if current is not None and tuple(current.shape[td.batch_dims :]) == (width,):
                     value = current.reshape(n, width).cpu().to(dtype).clone()
-                    value[:, slots] = base[:, slots]
+                    value[:, cols] = base[:, cols]
                 else:
                     value = base.clone()
                 if delta is not None and n_kf:
                     if every_row:
-                        value[:, slots] += delta.to(dtype)
+                        value[:, cols] += delta.to(dtype)
                     else:
                         value[rows[:, None], torch.tensor(slots)] += delta.to(dtype)
                 value = value.reshape(*batch_shape, width)
                 items.append((key, value if device is None else value.to(device)))
-        return _set_many(td, items)
+        _set_many(td, items, validated=prev is None or _same_layout(prev, td))
+        return _set_many(td, string_items)
 
     # -- torchrl hooks ----------------------------------------------------------
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -668,7 +725,7 @@ class _KeyframeToolTransform(_EvidenceTransform):
                     n = td.batch_size.numel()
                     cached = empty[(key, td.batch_size)] = _string_stack([self._empty_string(width)] * n, td.batch_size)
                 values[keys.index(key)] = cached
-        return _set_many(td, zip(keys, values))
+        return _set_many(td, zip(keys, values), validated=_same_layout(prev, td))
 
     def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:
         _check_batch(self, tensordict, tensordict_reset)
@@ -790,7 +847,9 @@ class _DerivedEvidenceTransform(_EvidenceTransform):
         if self.skip_non_keyframes and keyframe is not None and not bool(keyframe.any()):
             previous = _get_many(tensordict, self.out_keys)
             if all(isinstance(p, torch.Tensor) for p in previous):
-                return _set_many(next_tensordict, zip(self.out_keys, previous))
+                return _set_many(
+                    next_tensordict, zip(self.out_keys, previous), validated=_same_layout(tensordict, next_tensordict)
+                )
         return self._compute_all(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -801,18 +860,24 @@ class _DerivedEvidenceTransform(_EvidenceTransform):
         return self._compute_all(tensordict)
 
 
-def _carries(transform: Transform, next_tensordict: TensorDictBase) -> list | None:
+def _carries(transform: Transform, next_tensordict: TensorDictBase, flags: dict | None = None) -> list | None:
     """The keys ``transform`` would copy unchanged from the step's input (no keyframe
-    in the batch), or None when it has to run."""
+    in the batch), or None when it has to run. ``flags`` caches, per keyframe key,
+    whether the batch has a keyframe (valid while the keyframe flag is not rewritten)."""
     if not isinstance(transform, (_KeyframeToolTransform, _DerivedEvidenceTransform)):
         return None
     keys = transform._carry_keys()
     if keys is None:
         return None
-    flag = next_tensordict.get(transform.keyframe_key, None)
-    if flag is None or bool(flag.any()):
-        return None
-    return keys
+    key = transform.keyframe_key
+    if flags is not None and key in flags:
+        any_keyframe = flags[key]
+    else:
+        flag = next_tensordict.get(key, None)
+        any_keyframe = flag is None or bool(flag.any())
+        if flags is not None:
+            flags[key] = any_keyframe
+    return None if any_keyframe else keys
 
 
 def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -821,6 +886,9 @@ def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: Tens
     ``_step``; the copies are batched because on a fast env the per-key cost of a
     TensorDict ``set`` dominates a step without keyframe)."""
     pending: list = []
+    # whether the batch has a keyframe, per keyframe key: read once, after the
+    # transform that wrote it (a transform that runs may rewrite it, so it clears this)
+    flags: dict = {}
 
     def flush(td):
         if not pending:
@@ -828,7 +896,7 @@ def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: Tens
         keys = [key for _, group in pending for key in group]
         values = _get_many(tensordict, keys)
         if all(value is not None for value in values):
-            td = _set_many(td, zip(keys, values))
+            td = _set_many(td, zip(keys, values), validated=_same_layout(tensordict, td))
         else:  # some input lacks the state: let each transform handle it
             for transform, _ in pending:
                 td = transform._step(tensordict, td)
@@ -836,10 +904,11 @@ def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: Tens
         return td
 
     for transform in transforms:
-        keys = _carries(transform, next_tensordict)
+        keys = _carries(transform, next_tensordict, flags)
         if keys is not None:
             pending.append((transform, keys))
             continue
         next_tensordict = flush(next_tensordict)
         next_tensordict = transform._step(tensordict, next_tensordict)
+        flags.clear()
     return flush(next_tensordict)

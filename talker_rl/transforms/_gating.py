@@ -213,7 +213,12 @@ class KeyframeGate(_EvidenceTransform):
             zeros = np.zeros(n, dtype=np.int64)
             return (zeros, zeros, zeros, zeros.astype(bool)), np.zeros(n, dtype=bool)
         steps, decisions, chunk, pending = (v.reshape(n).cpu().numpy() for v in values)
-        state = (steps.astype(np.int64), decisions.astype(np.int64), chunk.astype(np.int64), pending.astype(bool))
+        state = (
+            steps.astype(np.int64, copy=False),
+            decisions.astype(np.int64, copy=False),
+            chunk.astype(np.int64, copy=False),
+            pending.astype(bool, copy=False),
+        )
         return state, np.ones(n, dtype=bool)
 
     # -- the update rule (env step, reset and forward all use it) -------------
@@ -247,7 +252,8 @@ class KeyframeGate(_EvidenceTransform):
         for key, value in zip(keys, (keyframe, decision, *state)):
             value = torch.from_numpy(np.ascontiguousarray(value)).reshape(shape)
             items.append((key, value if device is None else value.to(device)))
-        return _set_many(td, items)
+        # fresh [*B, 1] tensors on td's device: nothing for TensorDict.set to validate
+        return _set_many(td, items, validated=True)
 
     # -- torchrl hooks ----------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:

@@ -14,6 +14,7 @@ from talker_rl.tools._instructions import parse_instruction
 from talker_rl.transforms._base import (
     _flat_strings,
     _get_many,
+    _same_layout,
     _set_many,
     _leaf_spec,
     _require,
@@ -139,7 +140,11 @@ class InstructionParser(Transform):
         if isinstance(before, str) and isinstance(now, str) and before == now:
             queries, mask = _get_many(tensordict, (self.queries_key, self.mask_key))
             if queries is not None and isinstance(mask, torch.Tensor) and mask.shape[:-1] == next_tensordict.batch_size:
-                return _set_many(next_tensordict, ((self.queries_key, queries), (self.mask_key, mask)))
+                return _set_many(
+                    next_tensordict,
+                    ((self.queries_key, queries), (self.mask_key, mask)),
+                    validated=_same_layout(tensordict, next_tensordict),
+                )
         return self._call(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

@@ -17,6 +17,7 @@ from talker_rl.transforms._base import (
     _key_str,
     _leaf_spec,
     _reset_rows,
+    _same_layout,
     _set_many,
     _set_spec,
     mix_seed,
@@ -151,7 +152,11 @@ class EpisodeSeed(_EvidenceTransform):
             n = next_tensordict.batch_size.numel()
             return self._write(next_tensordict, self._derive(next_tensordict), torch.zeros(n, dtype=torch.int64))
         # the seed tensor is never modified: the next step holds the same object
-        return _set_many(next_tensordict, ((self.seed_key, seed), (self.step_key, step + 1)))
+        return _set_many(
+            next_tensordict,
+            ((self.seed_key, seed), (self.step_key, step + 1)),
+            validated=_same_layout(tensordict, next_tensordict),
+        )
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self.forward(next_tensordict)
