@@ -240,7 +240,9 @@ class GRPOLoss(LossModule):
             mask = mask & generated.to(torch.bool)
         log_probs = self._token_log_probs(tensordict, self.actor_network_params, tokens)
         ref = tensordict.get(self.tensor_keys.ref_log_prob, None)
-        if ref is None:
+        if ref is None and self.beta == 0.0:
+            ref = log_probs.detach()  # no anchor: skip the reference forward (its KL reads 0)
+        elif ref is None:
             with torch.no_grad():
                 ref = self._token_log_probs(tensordict, self.target_actor_network_params, tokens)
         flat = (*batch_shape, token_shape.numel())
