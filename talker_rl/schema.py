@@ -115,6 +115,7 @@ __all__ = [
     "ZERO_VARIANCE_GROUP_KEY",
     "TOOL_CALL_PARSED_KEY",
     "FORMAT_OK_KEY",
+    "EVIDENCE_READ_KEY",
     # prompt codes shared by the prompt builder and the losses
     "TEXT_LOGITS_KEY",
     "SEGMENT_PAD",
@@ -337,3 +338,6 @@ TOOL_CALL_PARSED_KEY: NestedKey = (EVIDENCE_KEY, "tool_call_parsed")
 #: Every tool call of the episode so far parsed, bool ``[1]`` (state of
 #: :class:`~talker_rl.transforms.SparseTaskReward`, the format term of Eq. 5).
 FORMAT_OK_KEY: NestedKey = (EVIDENCE_KEY, "format_ok")
+#: Written by :class:`~talker_rl.evaluation.EvalPolicy` at every decision: the
+#: policy read (or wrote) non-empty evidence, bool ``[1]``.
+EVIDENCE_READ_KEY: NestedKey = ("eval", "evidence_read")

@@ -34,8 +34,7 @@ from talker_rl import schema
 
 __all__ = ["EvalPolicy", "StepRecorder", "make_eval_env", "run_episodes", "EVIDENCE_READ_KEY"]
 
-#: Written by :class:`EvalPolicy` at every decision: the policy read (or wrote) non-empty evidence, bool ``[1]``.
-EVIDENCE_READ_KEY: NestedKey = ("eval", "evidence_read")
+EVIDENCE_READ_KEY = schema.EVIDENCE_READ_KEY
 
 
 class EvalPolicy(TensorDictModuleBase):

@@ -16,6 +16,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
+from talker_rl.transforms._base import _require
 
 __all__ = ["SparseTaskReward"]
 
@@ -98,19 +99,10 @@ class SparseTaskReward(Transform):
         self.format_ok_key = format_ok_key
         self.reward_key = reward_key
 
-    def _require(self, td: TensorDictBase, key: NestedKey, arg: str) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(
-                f"SparseTaskReward: required key {key!r} is not in the tensordict. Wrap an env that "
-                f"writes it or pass {arg}=<the key your env uses>."
-            )
-        return value
-
     def _reward(self, next_td: TensorDictBase, format_ok: torch.Tensor) -> torch.Tensor:
         shape = next_td.batch_size
-        success = _flag(self._require(next_td, self.success_key, "success_key"), shape, False)
-        done = _flag(self._require(next_td, self.done_key, "done_key"), shape, False)
+        success = _flag(_require(self, next_td, self.success_key, "success_key"), shape, False)
+        done = _flag(_require(self, next_td, self.done_key, "done_key"), shape, False)
         value = self.success_weight * success.float() + self.format_weight * format_ok.float()
         return torch.where(done, value, torch.zeros_like(value))
 
