@@ -122,15 +122,19 @@ class _Stepper:
         self.keyframes: list[bool] = []
 
     def block(self, actions) -> float:
+        outputs = []
         start = time.perf_counter()
         for action in actions:
             t0 = time.perf_counter()
             out = self.env.step(self.td.set("action", action))
             self.step_times.append(time.perf_counter() - t0)
             self.td = out["next"]
-            if self.wrapped:
-                self.keyframes.append(bool(self.td[schema.KEYFRAME_KEY].any()))
-        return time.perf_counter() - start
+            outputs.append(self.td)
+        elapsed = time.perf_counter() - start
+        # the keyframe flags are read after the clock stops: bookkeeping, not env cost
+        if self.wrapped:
+            self.keyframes.extend(bool(td[schema.KEYFRAME_KEY].any()) for td in outputs)
+        return elapsed
 
 
 def main() -> None:

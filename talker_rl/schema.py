@@ -116,6 +116,12 @@ __all__ = [
     "TOOL_CALL_PARSED_KEY",
     "FORMAT_OK_KEY",
     "EVIDENCE_READ_KEY",
+    # policy-driven tool calls (talker_rl.modules.ToolCallingPolicy)
+    "TOOL_CALL_ROOT_KEY",
+    "TOOL_CALL_LOGITS_KEY",
+    "TOOL_CALL_KEY",
+    "TOOL_CALL_LOG_PROB_KEY",
+    "TOOL_CALL_COUNT_KEY",
     # prompt codes shared by the prompt builder and the losses
     "TEXT_LOGITS_KEY",
     "SEGMENT_PAD",
@@ -341,3 +347,21 @@ FORMAT_OK_KEY: NestedKey = (EVIDENCE_KEY, "format_ok")
 #: Written by :class:`~talker_rl.evaluation.EvalPolicy` at every decision: the
 #: policy read (or wrote) non-empty evidence, bool ``[1]``.
 EVIDENCE_READ_KEY: NestedKey = ("eval", "evidence_read")
+
+
+# -- Policy-driven tool calls (InContextVLA(tool_calls=True), ToolCallingPolicy) ---
+TOOL_CALL_ROOT_KEY: NestedKey = "tool_call"
+#: Logits of the policy's call decision, float ``[2]`` (index 0: act directly,
+#: 1: call the evidence tools first), computed from the prompt positions
+#: before the evidence segment (the decision cannot see the caption it asks for).
+TOOL_CALL_LOGITS_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "logits")
+#: The call token the policy emitted, int64 ``[]`` per row (0 or 1): greedy
+#: under ``InteractionType.DETERMINISTIC``, sampled under ``RANDOM``.
+TOOL_CALL_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "token")
+#: Log-probability of that call token under the behaviour policy, float ``[]`` per row.
+TOOL_CALL_LOG_PROB_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "log_prob")
+#: Evidence-tool invocations at this decision, int64 ``[]`` per row (0 or 1 in
+#: the single-call-token form: 1 where the policy called, or where the
+#: heuristic keyframe gate forced the tools); sum it over an episode for the
+#: paper's tool calls per episode.
+TOOL_CALL_COUNT_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "count")

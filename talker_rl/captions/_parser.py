@@ -647,9 +647,11 @@ def _parse(text: str, table: EntityTable, lexicon: Lexicon) -> ParsedCaption:
 
     def keep(m: re.Match) -> str:
         quotes.append(m.group(1))
-        return f"§q{len(quotes) - 1}"
+        # the trailing space ends the slot number: a digit after the closing quote is not part of it
+        return f"§q{len(quotes) - 1} "
 
-    body = _QUOTE_RE.sub(keep, body)
+    # "§" marks our slots: one in the caption itself would be read as a slot (fuzz-found IndexError)
+    body = _QUOTE_RE.sub(keep, body.replace("§", " "))
     if '"' in body:
         result.errors.append("unbalanced quotes")
     matcher = _matcher(lexicon, table)
@@ -661,6 +663,8 @@ def _parse(text: str, table: EntityTable, lexicon: Lexicon) -> ParsedCaption:
             continue
         items = matcher.scan(tokens, values)
         last_subject = _interpret(items, last_subject, result.claims, result.errors, clause)
+    # a claim nobody can be its subject of ("At x=69, y=5.") is not attributed: not a well-formed caption
+    result.errors.extend(f"{c.kind} claim without a subject" for c in result.claims if c.subject is None)
     return result
 
 

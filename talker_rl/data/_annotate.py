@@ -139,12 +139,13 @@ def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None
         detector_dropout=config.detector_dropout,
         vlm_describe_prob=config.vlm_describe_prob,
         seed=config.seed,
-        time_dim=-1,  # stored trajectories [T]: gate and carry along time (no effect on an env)
+        time_dim=time_dim,
+        traj_key=traj_key,
     )
     engine = CaptionEngine(
         seed=config.seed, pool_size=config.pool_size, single_template=config.single_template, invalid=config.invalid
     )
-    pipeline.append(CaptionRenderer(engine, non_keyframe=config.non_keyframe, time_dim=-1))
+    pipeline.append(CaptionRenderer(engine, non_keyframe=config.non_keyframe, time_dim=time_dim, traj_key=traj_key))
     return pipeline
 
 

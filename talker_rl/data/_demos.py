@@ -70,6 +70,7 @@ __all__ = [
     "load_demos",
     "load_episode",
     "read_manifest",
+    "check_memmap_sizes",
 ]
 
 #: Per-step episode index (int64, no feature dim), the trajectory key of SliceSampler.
@@ -367,11 +368,77 @@ def _write_block(path: Path, data: TensorDictBase) -> None:
     (path / _BLOCK).write_text(json.dumps(layout))
 
 
+def check_memmap_sizes(prefix: str | Path) -> int:
+    """Check every memory-mapped file under ``prefix`` against the shape and dtype its ``meta.json`` records.
+
+    ``TensorDict.memmap`` writes one ``<key>.memmap`` file per tensor leaf and
+    one ``meta.json`` per (nested) TensorDict with each leaf's shape and
+    dtype. A file shorter or longer than ``prod(shape) * itemsize`` bytes is a
+    truncated or foreign store: reading it would give zeros (or garbage)
+    instead of the values that were written.
+
+    Args:
+        prefix: the directory a ``TensorDict`` was memory-mapped to.
+
+    Returns:
+        The number of files checked.
+
+    Raises:
+        ValueError: naming the first file whose size does not match its
+            metadata (or that is missing), or a corrupt ``meta.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> root = tempfile.mkdtemp()
+        >>> _ = TensorDict({"a": torch.zeros(3, 2)}, batch_size=[3]).memmap(root)
+        >>> check_memmap_sizes(root)
+        1
+    """
+    checked = 0
+    for meta in sorted(Path(prefix).rglob("meta.json")):
+        try:
+            entries = json.loads(meta.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{meta} is corrupt ({error}); the store under {prefix} cannot be read.") from error
+        if not isinstance(entries, dict):
+            raise ValueError(f"{meta} is corrupt (not a JSON object); the store under {prefix} cannot be read.")
+        for key, entry in entries.items():
+            if not isinstance(entry, dict) or "dtype" not in entry or "shape" not in entry or entry.get("is_nested"):
+                continue
+            try:
+                dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."))
+                expected = int(torch.Size(entry["shape"]).numel()) * torch.empty((), dtype=dtype).element_size()
+            except (AttributeError, TypeError, ValueError) as error:
+                raise ValueError(f"{meta}: entry {key!r} has an unreadable shape/dtype ({error}).") from error
+            file = meta.parent / f"{key}.memmap"
+            if not file.is_file():
+                if expected == 0:
+                    continue
+                raise ValueError(
+                    f"{file} is missing ({meta} records {key!r} with shape {entry['shape']}); the store is "
+                    "incomplete: collect (or annotate) the demos again."
+                )
+            size = file.stat().st_size
+            if size != expected:
+                raise ValueError(
+                    f"{file} holds {size} bytes but its metadata ({meta}: shape {entry['shape']}, "
+                    f"{entry['dtype']}) needs {expected}: the file is truncated or corrupt. Collect (or "
+                    "annotate) the demos again into a fresh --out."
+                )
+            checked += 1
+    return checked
+
+
 class _Block:
-    """A block opened for reading: its :class:`DemoStorage` and layout."""
+    """A block opened for reading (read-only, sizes checked): its :class:`DemoStorage` and layout."""
 
     def __init__(self, path: Path) -> None:
-        layout = json.loads((path / _BLOCK).read_text())
+        try:
+            layout = json.loads((path / _BLOCK).read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path / _BLOCK} is corrupt ({error}); collect the demos again.") from error
+        for part in (_ROWS, _FINAL):
+            check_memmap_sizes(path / part)
         self.layout = layout
         self.storage = DemoStorage(
             TensorDict.load_memmap(path / _ROWS),
@@ -417,6 +484,17 @@ def _drop_data(path: Path) -> None:
             child.unlink()
 
 
+def _read_json(path: Path) -> dict:
+    """A JSON object from ``path``, or a ``ValueError`` naming the file when it is corrupt."""
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is corrupt ({error}); it cannot be read.") from error
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is corrupt (a JSON {type(data).__name__}, expected an object).")
+    return data
+
+
 class DemoWriter:
     """Writes episodes under ``root`` and knows which ones are already there.
 
@@ -433,8 +511,10 @@ class DemoWriter:
         seed (int): base seed; episode ``i`` uses ``seed + i``.
 
     Raises:
-        ValueError: when ``root`` holds demos of another env or base seed
-            (resuming them would mix two datasets).
+        ValueError: when ``root`` holds episodes of another env or base seed
+            (resuming them would mix two datasets). A manifest that records
+            no episode (left by a run that failed before its first one)
+            does not block another env or seed.
 
     Examples:
         >>> import tempfile
@@ -459,8 +539,11 @@ class DemoWriter:
         (self.root / _EPISODES).mkdir(parents=True, exist_ok=True)
         manifest = self.root / _MANIFEST
         if manifest.exists():
-            previous = json.loads(manifest.read_text())
-            if previous.get("env") != self.env_name or previous.get("seed") != self.seed:
+            previous = _read_json(manifest)
+            # a manifest without episodes (a run that failed before its first one) holds nothing to protect
+            if (previous.get("episodes") or self.completed()) and (
+                previous.get("env") != self.env_name or previous.get("seed") != self.seed
+            ):
                 raise ValueError(
                     f"{self.root} holds demos of env={previous.get('env')!r} seed="
                     f"{previous.get('seed')!r}, not env={self.env_name!r} seed={self.seed!r}. "
@@ -586,13 +669,14 @@ def read_manifest(root: str | Path) -> dict:
 
     Raises:
         FileNotFoundError: when ``root`` is not a demo directory.
+        ValueError: when its manifest is corrupt.
     """
     path = Path(root) / _MANIFEST
     if not path.exists():
         raise FileNotFoundError(
             f"{root} is not a demo directory (no {_MANIFEST}); create one with `talker-rl collect --out {root}`."
         )
-    return json.loads(path.read_text())
+    return _read_json(path)
 
 
 class _EpisodeReader:
@@ -607,6 +691,7 @@ class _EpisodeReader:
         if (path / _BLOCK).is_file():
             return _Block(path).episode(int(index))
         if (path / _LEGACY_EPISODE_META).is_file():
+            check_memmap_sizes(path)
             return TensorDict.load_memmap(path)
         storage = self.root / _STORAGE
         if (storage / _BLOCK).is_file():
@@ -677,6 +762,9 @@ def load_demos(
         FileNotFoundError: when ``root`` is not a demo directory.
         RuntimeError: when the storage is missing or older than the episodes
             (an interrupted collection): rerun the same collect command.
+        ValueError: when a stored file's size does not match its metadata
+            (a truncated or corrupt store; the message names the file), or
+            the manifest / block metadata is corrupt.
 
     Examples:
         >>> rb = load_demos("demos/robosuite-Lift", batch_size=4)  # doctest: +SKIP
@@ -699,6 +787,7 @@ def load_demos(
         storage, vocabularies = block.storage, block.layout["strings"]
     else:  # a directory written before the block layout
         storage = LazyMemmapStorage(sum(r["steps"] for r in manifest["episodes"]))
+        check_memmap_sizes(root / _STORAGE)
         storage.loads(root / _STORAGE)
         strings = root / _LEGACY_STRINGS
         vocabularies = json.loads(strings.read_text()) if strings.exists() else {}

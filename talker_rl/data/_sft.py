@@ -25,9 +25,24 @@ Sampling is uniform with replacement over every demo step and draws from the
 buffer's own ``torch.Generator`` (``generator=``), so saving
 ``generator.get_state()`` with a checkpoint and restoring it gives the same
 batches again: resumption is exact.
+
+Prefetching (``prefetch=1``, off by default): the replay buffer samples the
+next batch (index draw, memory-mapped read, string decoding) in a background
+thread while the caller trains on the current one; the SFT transforms still
+run in the calling thread. The batches are the same as without prefetching
+(one prefetch thread draws the indices from the generator in order), but
+the generator runs one draw ahead of the batches consumed, so for an exact
+resume save :meth:`SFTDataset.generator_state` (the state before the next
+batch's draw), not ``generator.get_state()``. Refused (``ValueError``):
+``prefetch > 1`` (several threads would draw from one generator in an
+unreproducible order) and an ``augment`` transform drawing from the same
+generator (its draws in the calling thread would interleave with the
+prefetch thread's in an unreproducible order; give it its own generator).
 """
 from __future__ import annotations
 
+import collections
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
@@ -174,24 +189,54 @@ class SFTDataset:
     the same for given rows (full passes over the data).
 
     Built by :func:`make_sft_buffer`; attributes: ``buffer``, ``transform``,
-    ``generator`` (the sampler's RNG: save ``generator.get_state()`` for an
-    exact resume), ``action_dim``, ``state_dim``, ``has_captions``.
+    ``generator`` (the sampler's RNG: save :meth:`generator_state` for an
+    exact resume), ``action_dim``, ``state_dim``, ``has_captions``, ``prefetch``.
     """
 
-    def __init__(self, buffer, transform, *, generator, action_dim: int, state_dim: int | None, has_captions: bool):
+    def __init__(self, buffer, transform, *, generator, action_dim: int, state_dim: int | None, has_captions: bool,
+                 prefetch: int = 0):
         self.buffer = buffer
         self.transform = transform
         self.generator = generator
         self.action_dim = int(action_dim)
         self.state_dim = state_dim
         self.has_captions = bool(has_captions)
+        self.prefetch = int(prefetch)
+        # with prefetching: the generator state before each index draw not yet consumed by sample()
+        self._states: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        if self.prefetch:
+            sampler = buffer.sampler
+            draw = sampler.sample
+
+            def recorded(*args, **kwargs):
+                with self._lock:
+                    self._states.append(self.generator.get_state())
+                    return draw(*args, **kwargs)
+
+            sampler.sample = recorded
 
     def __len__(self) -> int:
         return len(self.buffer)
 
     def sample(self) -> TensorDictBase:
         """One training batch ``[batch_size]``."""
-        return self.transform(self.buffer.sample())
+        data = self.buffer.sample()
+        if self.prefetch:
+            with self._lock:
+                self._states.popleft()  # the draw of this batch
+        return self.transform(data)
+
+    def generator_state(self) -> torch.Tensor:
+        """The generator state that replays the next batch (save it for an exact resume).
+
+        Without prefetching, ``generator.get_state()``; with it, the state
+        recorded before the draw of the prefetched (not yet returned) batch.
+        Restore it with ``generator.set_state`` on a fresh dataset before its
+        first ``sample()``.
+        """
+        with self._lock:
+            return self._states[0].clone() if self._states else self.generator.get_state()
 
     def rows(self, index: torch.Tensor) -> TensorDictBase:
         """The training samples of storage rows ``index`` ``[n]``."""
@@ -210,6 +255,7 @@ def make_sft_buffer(
     captions: Literal["demos", "none"] = "demos",
     augment: Transform | None = None,
     transforms: Sequence[Transform] = (),
+    prefetch: int = 0,
 ) -> SFTDataset:
     """The SFT dataset over a demo directory's replay buffer (see the module docstring).
 
@@ -226,6 +272,10 @@ def make_sft_buffer(
             required, see Raises); ``"none"``: every caption ``""`` (plain BC).
         augment (Transform, optional): image augmentation applied to every sample.
         transforms (sequence of Transform): appended last (e.g. ``PromptTransform``).
+        prefetch (int): ``1``: the replay buffer samples the next batch in a
+            background thread (``TensorDictReplayBuffer(prefetch=1)``); ``0``
+            (default): no prefetching. The batches are the same either way;
+            see the module docstring for resuming with it.
 
     Returns:
         An :class:`SFTDataset`.
@@ -234,7 +284,9 @@ def make_sft_buffer(
         FileNotFoundError, RuntimeError: from :func:`~talker_rl.data.load_demos`.
         ValueError: for ``chunk_size < 1``, ``batch_size < 1``, an action
             tokenizer whose ``action_dim`` differs from the demos', or
-            ``captions="demos"`` on demos without captions.
+            ``captions="demos"`` on demos without captions; ``prefetch`` not
+            0 or 1, or ``prefetch=1`` with an ``augment`` that draws from
+            ``generator`` (both break the reproducibility of the batches).
 
     Examples:
         >>> import tempfile
@@ -257,6 +309,17 @@ def make_sft_buffer(
         raise ValueError(f"chunk_size and batch_size must be >= 1, got {chunk_size} and {batch_size}.")
     if captions not in ("demos", "none"):
         raise ValueError(f"Unknown captions {captions!r}. Available: ['demos', 'none'].")
+    if int(prefetch) not in (0, 1):
+        raise ValueError(
+            f"prefetch must be 0 or 1, got {prefetch}: with more prefetch threads the batches would be drawn from the "
+            "sampler's generator in an unreproducible order (no exact resume). Use prefetch=1."
+        )
+    if int(prefetch) and augment is not None and generator is not None and getattr(augment, "generator", None) is generator:
+        raise ValueError(
+            "prefetch=1 with an augment transform drawing from the sampler's generator: the prefetch thread's index "
+            "draws and the augmentation's draws would interleave in an unreproducible order. Give the augmentation "
+            "its own torch.Generator, or pass prefetch=0."
+        )
     buffer = load_demos(demos, batch_size=int(batch_size))
     captioned = has_captions(buffer)
     if captions == "demos" and not captioned:
@@ -295,10 +358,16 @@ def make_sft_buffer(
         parts.append(augment)
     parts += list(transforms)
     generator = generator if generator is not None else torch.Generator().manual_seed(0)
+    if int(prefetch):
+        # load_demos takes no prefetch: the same storage, sampler and transform in a prefetching buffer
+        from torchrl.data import TensorDictReplayBuffer
+
+        buffer = TensorDictReplayBuffer(storage=buffer.storage, sampler=buffer.sampler, transform=buffer.transform,
+                                        batch_size=int(batch_size), prefetch=int(prefetch))
     buffer.set_rng(generator)
     return SFTDataset(
         buffer, Compose(*parts), generator=generator, action_dim=actions.shape[-1], state_dim=state_dim,
-        has_captions=captioned,
+        has_captions=captioned, prefetch=int(prefetch),
     )
 
 

@@ -1,5 +1,6 @@
 """Evaluation: checkpoints (discovery, the evidence record, the torchrl training checkpoint), statistics,
-training curves, and seeded rollouts through torchrl envs."""
+training curves, seeded rollouts through torchrl envs (``SerialEnv`` / ``ParallelEnv``), and seeded evaluation during
+training on ``torchrl.collectors.Evaluator``, and the counterfactual-evidence probe."""
 from talker_rl.evaluation._checkpoint import (
     CHECKPOINT_PREFIX,
     CHECKPOINTS_DIR,
@@ -16,17 +17,25 @@ from talker_rl.evaluation._checkpoint import (
 )
 from talker_rl.evaluation._curves import save_curves
 from talker_rl.evaluation._evaluate import caption_mode, evaluate
+from talker_rl.evaluation._probe import counterfactual_pairs, counterfactual_probe, episode_steps
 from talker_rl.evaluation._rollout import EVIDENCE_READ_KEY, EvalPolicy, StepRecorder, make_eval_env, run_episodes
+from talker_rl.evaluation._training import SeedSchedule, TrainingEvaluator, episode_metrics
 from talker_rl.evaluation._stats import format_summary_table, summarize_task, wilson_interval
 
 __all__ = [
     "evaluate",
     "caption_mode",
+    "counterfactual_probe",
+    "counterfactual_pairs",
+    "episode_steps",
     "EvalPolicy",
     "StepRecorder",
     "EVIDENCE_READ_KEY",
     "make_eval_env",
     "run_episodes",
+    "TrainingEvaluator",
+    "SeedSchedule",
+    "episode_metrics",
     "CHECKPOINT_PREFIX",
     "CHECKPOINTS_DIR",
     "EVIDENCE_FILE",

@@ -11,7 +11,11 @@ evaluation reads it from the checkpoint itself, never from the demos' folder.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import os
+import re
 from pathlib import Path
 
 import torch
@@ -29,6 +33,10 @@ __all__ = [
     "save_policy",
     "training_checkpoint",
     "checkpoint_rotation",
+    "DIGEST_FILE",
+    "write_checkpoint_digest",
+    "verify_checkpoint",
+    "load_latest_intact",
 ]
 
 POLICY_DIR = "policy"
@@ -37,23 +45,186 @@ CHECKPOINTS_DIR = "checkpoints"
 #: Prefix of the torchrl CheckpointRotation entries (``step-<12 digits>``).
 CHECKPOINT_PREFIX = "step"
 _POLICY_CONFIG = "config.json"
+#: Sizes and SHA-256 of a checkpoint's files, written next to its manifest once it is in place.
+DIGEST_FILE = "digest.json"
+#: Prefix a corrupt checkpoint is renamed with (kept on disk, ignored by the rotation).
+CORRUPT_PREFIX = "corrupt-"
+_log = logging.getLogger("talker_rl")
 _FORMAT = "talker_rl.evidence_record"
 _KINDS = ("in-context", "bc", "gen-cot")
 
 
+def _candidates(out: str | Path) -> list[Path]:
+    """The ``step-N`` entries of ``<out>/checkpoints``, newest step first."""
+    root = Path(out) / CHECKPOINTS_DIR
+    if not root.is_dir():
+        return []
+    pattern = re.compile(rf"^{CHECKPOINT_PREFIX}-(\d+)$")
+    found = [(int(m.group(1)), p) for p in root.iterdir() if (m := pattern.match(p.name)) and p.is_dir()]
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_checkpoint_digest(path: str | Path) -> Path:
+    """Write ``<path>/digest.json``: size and SHA-256 of every file of the checkpoint (atomically).
+
+    Written after the checkpoint is in place: a process killed before it
+    leaves a checkpoint without digest, which :func:`verify_checkpoint` checks
+    by its manifest and file sizes only.
+    """
+    path = Path(path)
+    files = {
+        file.relative_to(path).as_posix(): {"bytes": file.stat().st_size, "sha256": _file_digest(file)}
+        for file in sorted(path.rglob("*"))
+        if file.is_file() and file.name != DIGEST_FILE and not file.name.startswith(f".{DIGEST_FILE}")
+    }
+    target = path / DIGEST_FILE
+    tmp = path / f".{DIGEST_FILE}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps({"files": files}, indent=1))
+    os.replace(tmp, target)
+    return target
+
+
+def verify_checkpoint(path: str | Path) -> str | None:
+    """Why the checkpoint at ``path`` cannot be trusted, or ``None`` when it is intact.
+
+    Checks: a valid torchrl manifest with a ``step``; every file the manifest
+    lists exists and is not empty; with a ``digest.json``, every file has
+    its recorded size and SHA-256. (Loading it, :func:`load_latest_intact`,
+    is the last check.)
+    """
+    from torchrl.checkpoint import Checkpoint, CheckpointError
+
+    path = Path(path)
+    try:
+        manifest = Checkpoint.manifest(path)
+    except (CheckpointError, OSError, ValueError) as error:
+        return f"unreadable manifest ({error})"
+    if not isinstance(manifest.get("metadata"), dict) or "step" not in manifest["metadata"]:
+        return "manifest without a step"
+    for record in manifest["components"].values():
+        for name in record.get("files", []):
+            file = path / record["path"] / name
+            if not file.is_file():
+                return f"missing file {file}"
+            if file.stat().st_size == 0:
+                return f"empty file {file}"
+    digest = path / DIGEST_FILE
+    if digest.is_file():
+        try:
+            files = json.loads(digest.read_text())["files"]
+        except (json.JSONDecodeError, KeyError, TypeError) as error:
+            return f"corrupt {DIGEST_FILE} ({error})"
+        for name, expected in files.items():
+            file = path / name
+            if not file.is_file():
+                return f"missing file {file}"
+            if file.stat().st_size != expected["bytes"]:
+                return f"{file} holds {file.stat().st_size} bytes, {expected['bytes']} were written (truncated)"
+            if _file_digest(file) != expected["sha256"]:
+                return f"{file} does not match its SHA-256 (garbled)"
+    return None
+
+
+def _restore_interrupted(root: Path) -> None:
+    """Finish what a killed torchrl checkpoint write left in ``root``.
+
+    ``Checkpoint.save`` stages into ``.<name>.stage-<uuid>`` and, replacing an
+    existing entry, moves it to ``.<name>.backup-<uuid>`` first; the rotation
+    deletes through ``.<name>.delete-<uuid>``. A backup whose entry is gone is
+    renamed back; stages and deletions are removed.
+    """
+    import shutil
+
+    if not root.is_dir():
+        return
+    for leftover in root.iterdir():
+        match = re.match(r"^\.(.+)\.(stage|backup|delete)-[0-9a-f]+$", leftover.name)
+        if match is None:
+            continue
+        name, kind = match.groups()
+        if kind == "backup" and not (root / name).exists():
+            leftover.rename(root / name)
+        elif leftover.is_dir():
+            shutil.rmtree(leftover, ignore_errors=True)
+        else:
+            leftover.unlink(missing_ok=True)
+
+
 def latest_checkpoint(out: str | Path) -> Path | None:
-    """The newest complete checkpoint directory under ``<out>/checkpoints``, or ``None``.
+    """The newest intact checkpoint directory under ``<out>/checkpoints`` (:func:`verify_checkpoint`), or ``None``.
+
+    Corrupt newer ones are skipped (and left as they are; :func:`load_latest_intact` moves them aside).
 
     Examples:
         >>> latest_checkpoint("runs/nothing") is None
         True
     """
-    from torchrl.checkpoint import CheckpointRotation
+    for path in _candidates(out):
+        if verify_checkpoint(path) is None:
+            return path
+    return None
 
+
+def load_latest_intact(checkpoint, out: str | Path) -> Path | None:
+    """Load the newest intact checkpoint of ``<out>/checkpoints`` into ``checkpoint``; return its path.
+
+    Newest first, each candidate is verified (:func:`verify_checkpoint`) and
+    loaded; once one loads, the newer ones that failed are renamed
+    ``corrupt-step-N`` (kept on disk for inspection, ignored by the rotation,
+    which would otherwise keep them as the newest) with a ``logging``
+    warning that names each one, the reason and the checkpoint resumed. Loading an
+    older checkpoint restores every component, so what a failed load may
+    have restored is overwritten.
+
+    Args:
+        checkpoint: the run's :func:`training_checkpoint`.
+        out: the run directory.
+
+    Returns:
+        The loaded checkpoint's path, or ``None`` when there is none.
+
+    Raises:
+        ValueError: when checkpoints exist but none of them is intact (the
+            message names them: start over with ``--overwrite``).
+    """
     root = Path(out) / CHECKPOINTS_DIR
-    if not root.is_dir():
-        return None
-    return CheckpointRotation(root, keep_last=1, prefix=CHECKPOINT_PREFIX).latest()
+    _restore_interrupted(root)
+    rejected: list[tuple[Path, str]] = []
+    for path in _candidates(out):
+        reason = verify_checkpoint(path)
+        if reason is None:
+            try:
+                checkpoint.load(path)
+            except Exception as error:  # noqa: BLE001 - any failure to load is a corrupt checkpoint
+                reason = f"cannot be loaded ({type(error).__name__}: {error})"
+        if reason is not None:
+            rejected.append((path, reason))
+            continue
+        for bad, why in rejected:
+            corrupt = bad.with_name(f"{CORRUPT_PREFIX}{bad.name}")
+            counter = 1
+            while corrupt.exists():
+                corrupt = bad.with_name(f"{CORRUPT_PREFIX}{bad.name}-{counter}")
+                counter += 1
+            bad.rename(corrupt)
+            _log.warning("checkpoint %s is corrupt: %s; renamed it %s (kept on disk)", bad, why, corrupt.name)
+        if rejected:
+            _log.warning("resuming from %s, the newest intact checkpoint", path)
+        return path
+    if rejected:
+        raise ValueError(
+            f"every checkpoint under {root} is corrupt ({'; '.join(f'{p.name}: {why}' for p, why in rejected)}); "
+            "pass --overwrite to move the run aside and start over."
+        )
+    return None
 
 
 def find_policy_dir(path: str | Path) -> Path:

@@ -4,8 +4,10 @@ Protocol (every option is an argument of :func:`evaluate`):
     * Episode ``i`` of a task is played with env seed ``seed + i``; the
       default ``seed`` (10000) is held out from the demo seeds ``0 .. N-1``
       of ``talker-rl collect``. ``num_envs`` workers play the episodes in
-      waves (:func:`~talker_rl.evaluation.run_episodes`); the episodes and
-      their outcomes do not depend on ``num_envs``.
+      waves (:func:`~talker_rl.evaluation.run_episodes`), in one process
+      (``backend="serial"``, a torchrl ``SerialEnv``) or one process per
+      worker (``backend="parallel"``, a ``ParallelEnv``); the episodes and
+      their outcomes do not depend on ``num_envs`` nor on the backend.
     * ``episodes`` per task (``env`` may list several tasks, comma-separated);
       ``max_steps`` policy steps per episode (0: the env's horizon), after
       ``wait_steps`` no-op steps (zero actions clamped to the action bounds,
@@ -32,12 +34,27 @@ the statistics of :func:`~talker_rl.evaluation.summarize_task`, and
 """
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
 from typing import Literal
 
 __all__ = ["evaluate", "caption_mode"]
+
+
+class _TaskEnv:
+    """Picklable base-env factory of one task: ``make_env(name, image_size=size)`` with the evaluation horizon."""
+
+    def __init__(self, name: str, size, horizon: int) -> None:
+        self.name, self.size, self.horizon = name, size, int(horizon)
+
+    def __call__(self):
+        from talker_rl.envs import make_env
+
+        base = make_env(self.name, **({"image_size": self.size} if self.size else {}))
+        base.max_episode_steps = self.horizon
+        return base
 
 
 def caption_mode(kind: str | None, evidence: str, record_evidence: dict | None, *, path: str = "") -> str:
@@ -114,6 +131,8 @@ def evaluate(
     evidence: Literal["auto", "pipeline", "none"] = "auto",
     image_size: int = 0,
     num_envs: int = 1,
+    backend: Literal["serial", "parallel"] = "serial",
+    mp_start_method: str = "forkserver",
     videos: int = 0,
     video_scale: int = 3,
     out: str | Path | None = None,
@@ -133,8 +152,14 @@ def evaluate(
         replan_every (int): steps between decisions (0: the whole chunk).
         evidence (str): ``"auto"``, ``"pipeline"`` or ``"none"`` (see the protocol).
         image_size (int): camera size (0: the training size).
-        num_envs (int): env workers (``SerialEnv``); results do not depend on it.
-        videos (int): episodes per task saved as overlay MP4s (needs ``out``).
+        num_envs (int): env workers; results do not depend on it.
+        backend (str): ``"serial"`` (a torchrl ``SerialEnv``, one process) or
+            ``"parallel"`` (a ``ParallelEnv``, one process per worker); results
+            do not depend on it (see :func:`~talker_rl.evaluation.make_eval_env`).
+        mp_start_method (str): start method of the ``ParallelEnv`` workers
+            (``"forkserver"`` or ``"spawn"``).
+        videos (int): episodes per task saved as overlay MP4s (needs ``out``;
+            ``backend="serial"`` only).
         video_scale (int): frame upscaling of the videos.
         out (str | Path, optional): write ``results.json`` and ``videos/`` here.
         progress (bool): tqdm bar per task.
@@ -147,7 +172,8 @@ def evaluate(
         ValueError: for a corrupt checkpoint, a checkpoint without evidence
             config (unless ``evidence="none"``), an unknown env name, a policy
             whose action dim, state dim or image size does not match the env,
-            ``replan_every`` above the policy's ``chunk_size``, or ``num_envs < 1``.
+            ``replan_every`` above the policy's ``chunk_size``, ``num_envs < 1``,
+            an unknown ``backend``, or ``videos`` with ``backend="parallel"``.
 
     Examples:
         >>> results = evaluate("runs/quickstart/in-context", env="robosuite:Lift", episodes=2)  # doctest: +SKIP
@@ -166,6 +192,13 @@ def evaluate(
     for name, value, low in (("episodes", episodes, 1), ("num_envs", num_envs, 1)):
         if int(value) < low:
             raise ValueError(f"{name} must be >= {low}, got {value}.")
+    if backend not in ("serial", "parallel"):
+        raise ValueError(f"Unknown backend {backend!r}. Available: ['serial', 'parallel'].")
+    if backend == "parallel" and int(videos) > 0 and out is not None:
+        raise ValueError(
+            f"videos={videos} needs backend='serial': the frames are recorded in the worker envs, which a "
+            "ParallelEnv keeps in other processes. Pass videos=0, or backend='serial' (--env-backend serial)."
+        )
     loaded = load_policy(checkpoint)
     names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
     if not names:
@@ -199,6 +232,7 @@ def evaluate(
         "decision_every": execute if mode == "pipeline" else None,
         "image_size": list(size) if isinstance(size, tuple) else (size or None),
         "num_envs": int(num_envs),
+        "env_backend": backend,
         "greedy": True,
     }
     wrapped = EvalPolicy(policy, caption_mode=mode, execute=execute)
@@ -212,25 +246,21 @@ def evaluate(
     records: list[dict] = []
     video_paths: list[str] = []
     for name in names:
-        facts: dict = {}
-
-        def make_base(name=name, facts=facts):
-            base = make_env(name, **({"image_size": size} if size else {}))
-            if not facts:  # the first env built (SerialEnv's metadata env): check it and fix the horizon
-                try:
-                    _check_compatible(loaded, base, name)
-                except ValueError:
-                    base.close()
-                    raise
-                facts["horizon"] = int(max_steps) or base.max_episode_steps
-            base.max_episode_steps = facts["horizon"] + int(wait_steps)
-            return base
+        # one env in this process checks the policy against the env and fixes the horizon; the workers are built
+        # by a picklable factory (a ParallelEnv sends it to the worker processes)
+        probe = make_env(name, **({"image_size": size} if size else {}))
+        try:
+            _check_compatible(loaded, probe, name)
+            horizon = int(max_steps) or probe.max_episode_steps
+        finally:
+            probe.close()
+        make_base = _TaskEnv(name, size, horizon + int(wait_steps))
 
         want_videos = out is not None and int(videos) > 0
         batched, workers = make_eval_env(
             make_base, num_envs=min(int(num_envs), int(episodes)),
-            evidence=(lambda: build_evidence(evidence_config)) if mode == "pipeline" else None,
-            record=want_videos,
+            evidence=functools.partial(build_evidence, evidence_config) if mode == "pipeline" else None,
+            record=want_videos, backend=backend, mp_start_method=mp_start_method,
         )
         bar = tqdm(total=int(episodes), desc=f"eval {name}", unit="episode", disable=not progress)
 
@@ -261,7 +291,7 @@ def evaluate(
         try:
             rows = run_episodes(
                 batched, workers, wrapped, seeds=[int(seed) + i for i in range(int(episodes))],
-                max_steps=facts["horizon"],
+                max_steps=horizon,
                 wait_steps=int(wait_steps), progress=lambda row: bar.update(1), on_episode=save_video,
             )
         finally:

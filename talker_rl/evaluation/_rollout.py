@@ -1,16 +1,45 @@
-"""Seeded evaluation episodes through torchrl envs: ``SerialEnv`` + :class:`~talker_rl.transforms.ChunkExecution` + ``env.rollout``.
+"""Seeded evaluation episodes through torchrl envs: ``SerialEnv`` / ``ParallelEnv`` + :class:`~talker_rl.transforms.ChunkExecution` + ``env.rollout``.
 
 Each worker env is ``TransformedEnv(base, Compose(*evidence, StepCounter(),
 RewardSum(), ChunkExecution()))``: the evidence pipeline (when given) runs on
 every env step, one outer step of the rollout is one policy decision whose
 chunk is executed open loop, and the step counter and the reward sum (reward
 = success of the step) give the episode's length and outcome. The
-``num_envs`` workers of a :class:`~torchrl.envs.SerialEnv` play the episodes
-in waves: before each wave, worker ``j`` is seeded with its episode's seed, so
-episode ``i`` always uses seed ``seeds[i]`` whatever ``num_envs`` is, and
-the policy is applied row by row (:class:`EvalPolicy`), so each episode's
-actions do not depend on the other rows of the batch: ``num_envs`` changes
-the wall time, never the episodes.
+``num_envs`` workers of a :class:`~torchrl.envs.SerialEnv` (``backend=
+"serial"``, one process) or of a :class:`~torchrl.envs.ParallelEnv`
+(``backend="parallel"``, one process per worker) play the episodes in
+waves: before each wave, worker ``j`` alone is seeded with its episode's
+seed (``env[j].set_seed(seed)``, a view on that worker, which reaches the
+worker process for ``ParallelEnv``), so episode ``i`` always uses seed
+``seeds[i]`` whatever ``num_envs`` and the backend are. The evidence
+transforms derive their episode seed (:class:`~talker_rl.transforms.EpisodeSeed`)
+from the reset observation the seeded env draws, so their noise follows the
+episode seed too. The policy runs in the calling process and is applied row
+by row (:class:`EvalPolicy`), so each episode's actions do not depend on the
+other rows of the batch: ``num_envs`` and the backend change the wall time,
+never the episodes.
+
+Fault policy: every worker's base env is wrapped in a :class:`SimFaultGuard`
+(``make_eval_env(fault_guard=True)``, the default). A simulator step that
+raises, or returns a non-finite value in any floating-point entry (NaN, inf:
+an unstable simulation), ends *that worker's* episode at that step: the step
+returns the last valid observation with ``done = terminated = True``, zero
+reward and ``success = False``, and ``"sim_fault"`` set to
+:data:`FAULT_EXCEPTION` or :data:`FAULT_NON_FINITE`; the worker's inner env is
+not stepped again until the next reset (the next wave re-seeds and resets
+it). The other workers of the batch go on untouched. :func:`run_episodes`
+counts such an episode as failed (``success`` False), reports it in its row
+(``"fault"``: ``"exception"`` / ``"non-finite"``, ``None`` otherwise) and logs
+a warning naming the episode and the seed; the worker logs the exception
+itself. Errors outside the simulator step (the policy, a bad chunk, the
+evidence transforms' documented errors) are not caught.
+
+``ParallelEnv`` workers are started with ``mp_start_method`` (default
+``"forkserver"``: ``fork`` can deadlock once the process holds an EGL / CUDA
+context, ``spawn`` re-imports everything per worker); the worker factory is
+sent to them with cloudpickle, so the base-env factory must not capture large
+objects (a policy). Close the env (``env.close()``) when done; the workers
+exit with it.
 
 The policy is any ``TensorDictModule`` writing an action chunk
 ``[*B, H, A]`` at ``chunk_key`` (``InContextVLA``, a torchrl or
@@ -19,6 +48,7 @@ executed as a chunk of one.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -28,11 +58,137 @@ import torch
 from tensordict import NonTensorData, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
 
-__all__ = ["EvalPolicy", "StepRecorder", "make_eval_env", "run_episodes", "EVIDENCE_READ_KEY"]
+__all__ = [
+    "EvalPolicy",
+    "StepRecorder",
+    "SimFaultGuard",
+    "make_eval_env",
+    "run_episodes",
+    "EVIDENCE_READ_KEY",
+    "FAULT_KEY",
+    "FAULT_EXCEPTION",
+    "FAULT_NON_FINITE",
+]
+
+_log = logging.getLogger("talker_rl")
+
+#: Observation entry of :class:`SimFaultGuard` (uint8 ``[*B, 1]``): 0 no fault, else the fault code.
+FAULT_KEY = "sim_fault"
+#: The simulator step raised.
+FAULT_EXCEPTION = 1
+#: The simulator step returned a NaN or an infinity.
+FAULT_NON_FINITE = 2
+_FAULT_NAMES = {FAULT_EXCEPTION: "exception", FAULT_NON_FINITE: "non-finite"}
+
+
+def _non_finite(td: TensorDictBase) -> list[str]:
+    """The floating-point entries of ``td`` holding a NaN or an infinity."""
+    bad = []
+    for key, value in td.items(include_nested=True, leaves_only=True):
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad.append("/".join(key) if isinstance(key, tuple) else str(key))
+    return bad
+
+
+class SimFaultGuard(EnvBase):
+    """Wraps a simulator env so that a failing step ends the episode instead of the process (the fault policy).
+
+    A ``_step`` of the wrapped env that raises (any ``Exception``) or returns
+    a non-finite floating-point value is replaced by a terminal step: the
+    last valid observation, ``done`` and ``terminated`` True (the rest of the
+    done spec, ``success`` included, False), zero reward, and
+    :data:`FAULT_KEY` set to :data:`FAULT_EXCEPTION` or
+    :data:`FAULT_NON_FINITE`. Until the next reset the wrapped env is not
+    stepped again. ``faults`` counts the faults of this guard.
+
+    Args:
+        env (EnvBase): the simulator env (unbatched or batched).
+
+    Examples:
+        >>> from talker_rl.testing import FaultyPointEnv
+        >>> env = SimFaultGuard(FaultyPointEnv(image_size=16, fail_seed=3, fail_step=2, mode="nan"))
+        >>> _ = env.set_seed(3)
+        >>> td = env.rollout(5)
+        >>> td.shape[0], int(td["next", "sim_fault"][-1]), bool(td["next", "done"][-1])
+        (2, 2, True)
+    """
+
+    def __init__(self, env: EnvBase) -> None:
+        from torchrl.data import Unbounded
+
+        super().__init__(device=env.device, batch_size=env.batch_size)
+        self.env = env
+        self.full_action_spec = env.full_action_spec.clone()
+        self.full_reward_spec = env.full_reward_spec.clone()
+        self.full_done_spec = env.full_done_spec.clone()
+        self.full_state_spec = env.full_state_spec.clone()
+        observation = env.full_observation_spec.clone()
+        observation[FAULT_KEY] = Unbounded(shape=(*env.batch_size, 1), dtype=torch.uint8, device=env.device)
+        self.full_observation_spec = observation
+        self._last: TensorDictBase | None = None
+        self._faulted = 0
+        self.faults = 0
+
+    def __getattr__(self, name: str):
+        # simulator attributes (max_episode_steps, image_size, ...) of the wrapped env
+        try:
+            return super().__getattr__(name)  # nn.Module: the wrapped env is a submodule
+        except AttributeError:
+            env = self.__dict__.get("_modules", {}).get("env")
+            if env is None or name.startswith("_"):
+                raise
+            return getattr(env, name)
+
+    def _set_seed(self, seed: int | None):
+        return self.env._set_seed(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        out = self.env._reset(tensordict, **kwargs)
+        out.set(FAULT_KEY, torch.zeros((*self.batch_size, 1), dtype=torch.uint8, device=self.device))
+        self._faulted = 0
+        self._last = out.select(*self.observation_keys, strict=False).clone()
+        return out
+
+    def _fault_step(self) -> TensorDictBase:
+        out = self.full_done_spec.zero()
+        out.update(self.full_reward_spec.zero())
+        for key in ("done", "terminated"):
+            if key in out.keys():
+                out.set(key, torch.ones_like(out.get(key)))
+        if self._last is not None:
+            out.update(self._last.clone())
+        out.set(FAULT_KEY, torch.full((*self.batch_size, 1), self._faulted, dtype=torch.uint8, device=self.device))
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._faulted:
+            return self._fault_step()
+        try:
+            out = self.env._step(tensordict)
+        except Exception as error:  # noqa: BLE001 - the fault policy: any simulator error ends the episode
+            _log.warning("simulator step raised %s: %s; the episode ends here as failed (sim_fault=%d)",
+                         type(error).__name__, error, FAULT_EXCEPTION)
+            self._faulted = FAULT_EXCEPTION
+        else:
+            bad = _non_finite(out)
+            if not bad:
+                out.set(FAULT_KEY, torch.zeros((*self.batch_size, 1), dtype=torch.uint8, device=self.device))
+                self._last = out.select(*self.observation_keys, strict=False).clone()
+                return out
+            _log.warning("simulator step returned non-finite values in %s; the episode ends here as failed "
+                         "(sim_fault=%d)", ", ".join(bad), FAULT_NON_FINITE)
+            self._faulted = FAULT_NON_FINITE
+        self.faults += 1
+        return self._fault_step()
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.env.close(raise_if_closed=False) if not self.env.is_closed else None
+        super().close(raise_if_closed=raise_if_closed)
 
 EVIDENCE_READ_KEY = schema.EVIDENCE_READ_KEY
 
@@ -186,50 +342,110 @@ class StepRecorder(Transform):
         return tensordict_reset
 
 
+#: modules the forkserver imports once, before forking the ParallelEnv workers
+FORKSERVER_PRELOAD = ("torch", "torchrl.envs", "talker_rl.envs", "talker_rl.transforms", "talker_rl.data")
+
+BACKENDS = ("serial", "parallel")
+
+
+class _EvalWorker:
+    """Builds one evaluation worker env (picklable when ``make_base`` and ``evidence`` are)."""
+
+    def __init__(self, make_base, evidence, record: bool, workers: list | None, fault_guard: bool = True) -> None:
+        self.make_base = make_base
+        self.evidence = evidence
+        self.record = record
+        self.workers = workers
+        self.fault_guard = fault_guard
+
+    def __getstate__(self) -> dict:
+        # the list of built envs stays in the calling process
+        return {**self.__dict__, "workers": None}
+
+    def __call__(self):
+        from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
+
+        from talker_rl.transforms import ChunkExecution
+
+        base = self.make_base()
+        if self.fault_guard:
+            base = SimFaultGuard(base)
+        parts = list(self.evidence()) if self.evidence is not None else []
+        if self.record:
+            parts.append(StepRecorder())
+        env = TransformedEnv(base, Compose(*parts, StepCounter(), RewardSum(), ChunkExecution()))
+        if self.workers is not None:
+            self.workers.append(env)
+        return env
+
+
 def make_eval_env(
     make_base: Callable[[], object],
     *,
     num_envs: int = 1,
     evidence: Callable[[], object] | None = None,
     record: bool = False,
+    backend: Literal["serial", "parallel"] = "serial",
+    mp_start_method: str = "forkserver",
+    fault_guard: bool = True,
 ):
-    """A :class:`~torchrl.envs.SerialEnv` of ``num_envs`` evaluation workers (see the module docstring).
+    """A batched env of ``num_envs`` evaluation workers (see the module docstring).
 
     Args:
-        make_base (callable): builds one base env (called once per worker).
+        make_base (callable): builds one base env (called once per worker,
+            in the worker's process for ``backend="parallel"``).
 
     Keyword Args:
         num_envs (int): workers.
         evidence (callable, optional): builds the evidence transforms of a
-            worker (e.g. ``lambda: build_evidence(config)``); ``None``: no tool runs.
-        record (bool): add a :class:`StepRecorder` to every worker (videos).
+            worker (e.g. ``functools.partial(build_evidence, config)``); ``None``: no tool runs.
+        record (bool): add a :class:`StepRecorder` to every worker (videos;
+            ``backend="serial"`` only: the recorders must live in this process).
+        backend (str): ``"serial"`` (:class:`~torchrl.envs.SerialEnv`, one
+            process) or ``"parallel"`` (:class:`~torchrl.envs.ParallelEnv`,
+            one process per worker). The episodes do not depend on it.
+        mp_start_method (str): start method of the ``ParallelEnv`` workers
+            (``"forkserver"`` or ``"spawn"``; ``"fork"`` can deadlock after
+            an EGL / CUDA context exists). With ``"forkserver"``, the modules
+            of :data:`FORKSERVER_PRELOAD` are preloaded in the fork server
+            (``multiprocessing.set_forkserver_preload``, effective when the
+            fork server is not running yet).
+        fault_guard (bool): wrap each base env in a :class:`SimFaultGuard`
+            (the fault policy of the module docstring). Default ``True``.
 
     Returns:
         ``(env, workers)``: the batched env and the list of the envs its
-        factory built (the metadata env first, then the workers, filled when
-        the env starts); :func:`run_episodes` seeds the last ``num_envs``.
+        factory built in this process (``SerialEnv``: the metadata env
+        first, then the workers, filled when the env starts;
+        ``ParallelEnv``: empty, the workers live in their processes).
 
     Raises:
-        ValueError: for ``num_envs < 1``.
+        ValueError: for ``num_envs < 1``, an unknown ``backend`` or
+            ``mp_start_method``, or ``record=True`` with ``backend="parallel"``.
     """
-    from torchrl.envs import Compose, RewardSum, SerialEnv, StepCounter, TransformedEnv
+    import multiprocessing
 
-    from talker_rl.transforms import ChunkExecution
+    from torchrl.envs import ParallelEnv, SerialEnv
 
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-    workers: list = []
-
-    def factory():
-        base = make_base()
-        parts = list(evidence()) if evidence is not None else []
+    if backend not in BACKENDS:
+        raise ValueError(f"Unknown backend {backend!r}. Available: {list(BACKENDS)}.")
+    if backend == "parallel":
+        methods = multiprocessing.get_all_start_methods()
+        if mp_start_method not in methods:
+            raise ValueError(f"Unknown mp_start_method {mp_start_method!r}. Available here: {methods}.")
         if record:
-            parts.append(StepRecorder())
-        env = TransformedEnv(base, Compose(*parts, StepCounter(), RewardSum(), ChunkExecution()))
-        workers.append(env)
-        return env
-
-    return SerialEnv(int(num_envs), factory), workers
+            raise ValueError(
+                "record=True needs backend='serial': the StepRecorder of a ParallelEnv worker lives in the worker's "
+                "process, out of reach of on_episode; use backend='serial' for videos."
+            )
+        if mp_start_method == "forkserver":
+            multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+        return ParallelEnv(int(num_envs), _EvalWorker(make_base, evidence, False, None, fault_guard),
+                           mp_start_method=mp_start_method), []
+    workers: list = []
+    return SerialEnv(int(num_envs), _EvalWorker(make_base, evidence, record, workers, fault_guard)), workers
 
 
 def _value(td: TensorDictBase, key, index):
@@ -239,7 +455,7 @@ def _value(td: TensorDictBase, key, index):
 
 def run_episodes(
     env,
-    workers: list,
+    workers: list | None,
     policy: EvalPolicy,
     *,
     seeds: Sequence[int],
@@ -251,8 +467,9 @@ def run_episodes(
     """Play one episode per seed through ``env.rollout`` (see the module docstring).
 
     Args:
-        env: the batched env of :func:`make_eval_env`.
-        workers (list): its worker envs.
+        env: the batched env of :func:`make_eval_env` (``SerialEnv`` or ``ParallelEnv``).
+        workers (list, optional): the worker envs it built in this process
+            (passed to ``on_episode``; ``None`` or empty for a ``ParallelEnv``).
         policy (EvalPolicy): the wrapped policy.
 
     Keyword Args:
@@ -263,14 +480,17 @@ def run_episodes(
         progress (callable, optional): called with each finished episode's row.
         on_episode (callable, optional): called as ``on_episode(i, worker_env)``
             after episode ``i`` (its worker still holds its last state, e.g. a
-            :class:`StepRecorder`'s steps).
+            :class:`StepRecorder`'s steps); the worker is ``None`` when
+            ``workers`` is empty (``ParallelEnv``).
 
     Returns:
         One row per seed: ``seed``, ``success``, ``steps`` (policy steps),
         ``decisions``, ``decisions_with_evidence``, ``tool_calls`` (per tool,
         wait steps included), ``timing`` (``decision_ms``: mean policy forward
         per decision, warm-up excluded; ``step_ms``: mean env step including
-        the tools, the wave's mean).
+        the tools, the wave's mean), ``fault`` (``None``, or ``"exception"`` /
+        ``"non-finite"`` for an episode the fault policy ended: it counts as a
+        failure, see the module docstring).
     """
     num_envs = env.batch_size[0]
     rows: list[dict] = []
@@ -281,10 +501,11 @@ def run_episodes(
         if env.is_closed:
             env.start()
         # SerialEnv builds one env for its metadata first, then its workers: the running ones are the last.
-        running = workers[-num_envs:]
+        running = list(workers[-num_envs:]) if workers else [None] * num_envs
         for j in range(num_envs):
-            # extra workers of the last wave replay a seed of the wave; their episodes are discarded
-            running[j].set_seed(int(wave_seeds[j % len(wave_seeds)]))
+            # worker j alone (a view: for ParallelEnv the command reaches the worker's process); extra workers of
+            # the last wave replay a seed of the wave and their episodes are discarded
+            env[j].set_seed(int(wave_seeds[j % len(wave_seeds)]))
         td = env.reset()
         if not warmed:
             chunk = policy.warm_up(td)
@@ -299,8 +520,10 @@ def run_episodes(
             per_decision = min(policy.execute or chunk.shape[-2], chunk.shape[-2]) if chunk.ndim > 1 else 1
         tick = time.perf_counter()
         if wait_steps:
-            spec = running[0].base_env.action_spec
-            noop = torch.zeros(spec.shape, dtype=spec.dtype).clamp(spec.space.low, spec.space.high)
+            # the chunk spec [N, H, A] carries the base env's action bounds
+            space = env.full_action_spec[schema.ACTION_CHUNK_KEY].space
+            low, high = space.low.reshape(-1, space.low.shape[-1])[0], space.high.reshape(-1, space.high.shape[-1])[0]
+            noop = torch.zeros_like(low).clamp(low, high)
             td.set(schema.ACTION_CHUNK_KEY, noop.expand(num_envs, int(wait_steps), *noop.shape).clone())
             td = env.step_mdp(env.step(td))
         policy.reset_timing(num_envs)
@@ -324,9 +547,16 @@ def run_episodes(
             calls = _value(nxt, schema.TOOL_CALLS_KEY, (j, last))
             read = trajectory.get(EVIDENCE_READ_KEY)[j, : last + 1]
             made = policy.decisions[j]
+            code = _value(nxt, FAULT_KEY, (j, last))
+            fault = None if code is None or int(code.reshape(-1)[0]) == 0 else _FAULT_NAMES.get(
+                int(code.reshape(-1)[0]), "fault")
+            if fault is not None:
+                _log.warning("episode %d (seed %d) failed: simulator fault (%s) after %d steps; counted as a "
+                             "failure, the other episodes go on", wave * num_envs + j, int(wave_seeds[j]), fault,
+                             steps)
             wave_rows.append({
                 "seed": int(wave_seeds[j]),
-                "success": bool(nxt.get("episode_reward")[j, last].item() > 0),
+                "success": fault is None and bool(nxt.get("episode_reward")[j, last].item() > 0),
                 "steps": steps,
                 "decisions": last + 1,
                 "decisions_with_evidence": int(read.sum()),
@@ -334,6 +564,7 @@ def run_episodes(
                 if calls is None
                 else {name: int(v) for name, v in zip(schema.TOOL_NAMES, calls.reshape(-1).tolist())},
                 "timing": {"decision_ms": 1000.0 * policy.times[j] / max(made, 1)},
+                "fault": fault,
             })
         step_ms = 1000.0 * elapsed / max(total_steps, 1)
         for row in wave_rows:

@@ -10,6 +10,9 @@
   :class:`PromptTransform` writes them on replay-buffer samples.
 * :func:`load_default_tokenizer` -- the offline BPE tokenizer shipped with the package.
 * :class:`PatchImageEncoder`, :class:`HFVisionEncoder` -- image tokens.
+* :class:`NumberEmbedding` -- value-aware offsets of number tokens (readable coordinates).
+* :class:`ToolCallingPolicy` -- policy-driven tool calls: the policy's call
+  token decides per row whether the evidence tools run before it acts.
 """
 from talker_rl.schema import (
     ATTENTION_MASK_KEY,
@@ -21,7 +24,9 @@ from talker_rl.schema import (
     PROMPT_TRUNCATED_KEY,
     SEGMENT_IDS_KEY,
 )
+from talker_rl.modules._numbers import NumberEmbedding, number_token_values
 from talker_rl.modules._policy import InContextVLA, default_backbone_config
+from talker_rl.modules._tool_calls import ToolCallingPolicy
 from talker_rl.modules._prompt import (
     IGNORE_INDEX,
     SCHEMES,
@@ -94,4 +99,7 @@ __all__ = [
     "make_vision_encoder",
     "HFVisionEncoder",
     "vision_encoder_from_config",
+    "NumberEmbedding",
+    "number_token_values",
+    "ToolCallingPolicy",
 ]

@@ -13,6 +13,9 @@ key                             read / written                               mea
 ``("vla_action", "chunk")``     written, float ``[H, A]``                    decoded bin centres
 ``("vla_action", "log_probs")`` written, float ``[H, A]``                    log-prob of every action token
 ``"generated_caption"``         written, str (``evidence="generate"``)       the evidence the policy wrote
+``("tool_call", "logits")``     written, float ``[2]`` (``tool_calls``)      act (0) or call the tools (1)
+``("tool_call", "token")``      written, int64 ``[]`` (``tool_calls``)       the call decision
+``("tool_call", "log_prob")``   written, float ``[]`` (``tool_calls``)       its log-probability
 ==============================  ===========================================  ====================================
 
 Logits only (losses): ``policy(td, logits_only=True)`` (or a policy built
@@ -48,6 +51,20 @@ stored ``"generated_caption"`` (re-tokenised: the written text, not its ids, is
 stored, so the values match the acting pass whenever the text re-tokenises to
 the ids that were sampled, as the BPE's own outputs normally do).
 
+Tool calls (``tool_calls=True``, off by default): a call head
+``nn.Linear(width, 2)`` reads the final hidden state at the last position
+*before the evidence segment* (the state token, or the last image token when
+``state_dim=None``) and writes the 2-way call logits at
+``schema.TOOL_CALL_LOGITS_KEY``; an acting pass also writes the call token
+(greedy under ``InteractionType.DETERMINISTIC``, sampled under ``RANDOM``)
+and its log-probability. The attention being causal, that position never sees
+the caption, so the decision cannot depend on the evidence it asks for, in the
+acting pass, in the teacher-forced pass of SFT (whose prompts hold the demos'
+captions) and in :meth:`log_prob` on stored rows, all with one forward pass
+and no second, caption-free prompt. On a caption-free prompt this position is
+the one just before the separator. :class:`~talker_rl.modules.ToolCallingPolicy`
+runs the tools on the rows that call and acts again on the caption.
+
 Checkpoints (:meth:`save_pretrained`): ``config.json`` (every constructor
 argument, the backbone and vision configs), ``model.safetensors`` (all weights)
 and ``tokenizer/``. Loading never unpickles and never runs remote code.
@@ -56,6 +73,7 @@ from __future__ import annotations
 
 import inspect
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -74,12 +92,14 @@ from talker_rl.schema import ATTENTION_MASK_KEY, GENERATED_CAPTION_KEY, INPUT_ID
 from talker_rl.modules._prompt import (
     SEGMENT_ACTION,
     SEGMENT_IMAGE,
+    SEGMENT_INSTRUCTION,
     SEGMENT_STATE,
     TEXT_LOGITS_KEY,
     PromptBuilder,
     Scheme,
     check_scheme,
 )
+from talker_rl.modules._numbers import NumberEmbedding, number_token_values
 from talker_rl.modules._tokenizer import SPECIAL_TOKENS, ensure_prompt_tokens, load_default_tokenizer
 from talker_rl.modules._vision import (
     PatchImageEncoder,
@@ -91,6 +111,7 @@ from talker_rl.modules._vision import (
 __all__ = ["InContextVLA", "default_backbone_config"]
 
 _FORMAT = "talker_rl.InContextVLA"
+_ACTION_DECODES = ("argmax", "local-mean")
 _FORMAT_VERSION = 1
 _CONFIG_FILE = "config.json"
 _WEIGHTS_FILE = "model.safetensors"
@@ -176,6 +197,22 @@ class InContextVLA(VLAWrapperBase):
             ``[B, num_tokens, hidden]``. Defaults to a
             :class:`~talker_rl.modules.PatchImageEncoder`.
         state_dim (int, optional): proprio size; ``None`` ignores the state.
+        state_mean, state_std (sequence of float, optional): z-score the state
+            with these ``state_dim`` statistics before projecting it (the
+            demos' mean and std, as robomimic and LeRobot normalise proprio);
+            both or neither; saved with the checkpoint. Defaults to no normalisation.
+        action_decode (str): how a greedy readout turns bin logits into the
+            action chunk: ``"argmax"`` (the most likely bin's centre, the
+            default) or ``"local-mean"`` (the probability-weighted mean of the
+            bin centres within ``decode_window`` bins of the argmax: sub-bin
+            precision without averaging across modes, such as open and closed
+            gripper). The tokens and log-probs are the argmax's either way;
+            sampled readouts (``InteractionType.RANDOM``) are never changed.
+        decode_window (int): half-width in bins of ``"local-mean"``. Defaults to 4.
+        number_embedding (bool): add a value-aware offset to the embedding
+            of every number token (:class:`~talker_rl.modules.NumberEmbedding`),
+            so that a policy trained from scratch can read the caption's
+            coordinates. Defaults to False.
         max_length (int): context budget of the prompt. Defaults to 256.
         truncation (str): ``"caption"`` or ``"error"`` (see :class:`PromptBuilder`).
         evidence (str): ``"inject"`` reads the caption key; ``"generate"``
@@ -197,10 +234,15 @@ class InContextVLA(VLAWrapperBase):
         return_logits (bool): also write the action logits.
         logits_only (bool): teacher-forced pass on every call (see above);
             per call: ``policy(td, logits_only=True)``.
+        tool_calls (bool): add the call head and write the call decision
+            (see "Tool calls" in the module docstring). Needs
+            ``evidence="inject"``. Defaults to False (checkpoints written
+            before the option load with it off).
 
     Raises:
         ValueError: on inconsistent sizes (action bounds or tokenizer vs
-            ``action_dim``, unknown ``evidence``).
+            ``action_dim``, unknown ``evidence``, ``tool_calls`` with
+            ``evidence="generate"``).
 
     Examples:
         >>> from tensordict import TensorDict, NonTensorStack
@@ -230,6 +272,9 @@ class InContextVLA(VLAWrapperBase):
         prompt_attention_mask: NestedKey = ATTENTION_MASK_KEY
         prompt_segment_ids: NestedKey = SEGMENT_IDS_KEY
         text_logits: NestedKey = TEXT_LOGITS_KEY
+        tool_call_logits: NestedKey = schema.TOOL_CALL_LOGITS_KEY
+        tool_call: NestedKey = schema.TOOL_CALL_KEY
+        tool_call_log_prob: NestedKey = schema.TOOL_CALL_LOG_PROB_KEY
 
     def __init__(
         self,
@@ -244,6 +289,11 @@ class InContextVLA(VLAWrapperBase):
         tokenizer=None,
         vision_encoder: nn.Module | None = None,
         state_dim: int | None = None,
+        state_mean: Sequence[float] | torch.Tensor | None = None,
+        state_std: Sequence[float] | torch.Tensor | None = None,
+        action_decode: Literal["argmax", "local-mean"] = "argmax",
+        decode_window: int = 4,
+        number_embedding: bool = False,
         max_length: int = 256,
         truncation: Literal["caption", "error"] = "caption",
         evidence: Literal["inject", "generate"] = "inject",
@@ -263,6 +313,7 @@ class InContextVLA(VLAWrapperBase):
         output_mode: Literal["both", "tokens", "chunk"] = "both",
         return_logits: bool = False,
         logits_only: bool = False,
+        tool_calls: bool = False,
     ) -> None:
         from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -270,8 +321,21 @@ class InContextVLA(VLAWrapperBase):
             raise ValueError(f"action_dim and chunk_size must be >= 1, got {action_dim} and {chunk_size}.")
         if evidence not in ("inject", "generate"):
             raise ValueError(f"evidence must be 'inject' or 'generate', got {evidence!r}.")
+        if tool_calls and evidence != "inject":
+            raise ValueError(
+                f"tool_calls=True needs evidence='inject' (the tools' caption is injected), got evidence={evidence!r}; "
+                "a Gen-CoT policy writes its own evidence and calls no tools."
+            )
         if state_dim is not None and int(state_dim) < 1:
             raise ValueError(f"state_dim must be >= 1 or None, got {state_dim}.")
+        if action_decode not in _ACTION_DECODES:
+            raise ValueError(f"Unknown action_decode {action_decode!r}. Available: {list(_ACTION_DECODES)}.")
+        if int(decode_window) < 0:
+            raise ValueError(f"decode_window must be >= 0 bins, got {decode_window}.")
+        if (state_mean is None) != (state_std is None):
+            raise ValueError("state_mean and state_std go together: pass both (the demos' statistics) or neither.")
+        if state_mean is not None and state_dim is None:
+            raise ValueError("state_mean/state_std need state_dim: the policy reads no state with state_dim=None.")
         if int(min_evidence_tokens) < 0 or int(max_evidence_tokens) < int(min_evidence_tokens):
             raise ValueError(
                 f"need 0 <= min_evidence_tokens <= max_evidence_tokens, got {min_evidence_tokens} and "
@@ -326,6 +390,23 @@ class InContextVLA(VLAWrapperBase):
         self.tokenizer = tokenizer
         self.backbone_source = backbone_source
         self.state_dim = None if state_dim is None else int(state_dim)
+        self.normalize_state = state_mean is not None
+        if self.normalize_state:
+            mean = torch.as_tensor(state_mean, dtype=torch.float32).flatten()
+            std = torch.as_tensor(state_std, dtype=torch.float32).flatten()
+            if mean.numel() != self.state_dim or std.numel() != self.state_dim:
+                raise ValueError(
+                    f"state_mean and state_std must hold state_dim={self.state_dim} values, got {mean.numel()} and "
+                    f"{std.numel()}."
+                )
+            if not bool(torch.isfinite(mean).all()) or not bool((std > 0).all()):
+                raise ValueError(f"state_std must be > 0 and both statistics finite, got std={std.tolist()}.")
+            # not in the state dict: they are constructor arguments, saved in config.json
+            self.register_buffer("state_mean", mean, persistent=False)
+            self.register_buffer("state_std", std, persistent=False)
+        self.action_decode = action_decode
+        self.decode_window = int(decode_window)
+        self._decode_logits: torch.Tensor | None = None
         self.evidence = evidence
         self.max_length = int(max_length)
         self.truncation = truncation
@@ -333,6 +414,7 @@ class InContextVLA(VLAWrapperBase):
         self.min_evidence_tokens = int(min_evidence_tokens)
         width = backbone.get_input_embeddings().embedding_dim
         self.hidden_size = width
+        self.number_embedding = NumberEmbedding(number_token_values(tokenizer), width) if number_embedding else None
         if vision_encoder is None:
             vision_encoder = PatchImageEncoder(width, patch_size=image_patch_size, grid_size=image_grid_size)
         self.vision = vision_encoder
@@ -361,6 +443,11 @@ class InContextVLA(VLAWrapperBase):
         self._text_logits: torch.Tensor | None = None
         self._generated: list[str] | None = None
         self._tensor_keys.caption = caption_key
+        # built last: with tool_calls=False the module (and its random init) is exactly the one without the option
+        self.tool_calls = bool(tool_calls)
+        self.call_head = nn.Linear(width, 2) if self.tool_calls else None
+        self._call_logits: torch.Tensor | None = None
+        self._want_call = False  # inside forward / log_prob: keep the call logits of the pass
         self._update_keys()
 
     # -- construction helpers -------------------------------------------------------
@@ -392,6 +479,9 @@ class InContextVLA(VLAWrapperBase):
         caption = self._tensor_keys.caption
         if getattr(self, "evidence", "inject") == "inject" and caption is not None:
             self.in_keys = [*self.in_keys, caption]
+        if getattr(self, "tool_calls", False):
+            keys = self._tensor_keys
+            self.out_keys = [*self.out_keys, keys.tool_call_logits, keys.tool_call, keys.tool_call_log_prob]
 
     @property
     def num_action_tokens(self) -> int:
@@ -540,8 +630,15 @@ class InContextVLA(VLAWrapperBase):
         )
         return out.last_hidden_state
 
-    def _embed_inputs(self, images, states, input_ids, segment_ids, *, with_actions: bool = True) -> torch.Tensor:
+    def _embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
+        """Token embeddings, plus the number offsets when ``number_embedding`` is on."""
         embeds = self.model.get_input_embeddings()(input_ids)
+        if self.number_embedding is not None:
+            embeds = embeds + self.number_embedding(input_ids).to(embeds.dtype)
+        return embeds
+
+    def _embed_inputs(self, images, states, input_ids, segment_ids, *, with_actions: bool = True) -> torch.Tensor:
+        embeds = self._embed_tokens(input_ids)
         batch = input_ids.shape[0]
         image_mask = segment_ids == SEGMENT_IMAGE
         expected = self.vision.num_tokens
@@ -555,6 +652,8 @@ class InContextVLA(VLAWrapperBase):
         embeds = embeds.masked_scatter(image_mask.unsqueeze(-1).expand_as(embeds), image_tokens)
         if self.state_proj is not None:
             state_mask = segment_ids == SEGMENT_STATE
+            if self.normalize_state:
+                states = (states - self.state_mean.to(states)) / self.state_std.to(states)
             embeds = embeds.masked_scatter(
                 state_mask.unsqueeze(-1).expand_as(embeds), self.state_proj(states).to(embeds.dtype)
             )
@@ -614,6 +713,24 @@ class InContextVLA(VLAWrapperBase):
         """The backbone's LM head on hidden states: ``[..., D] -> [..., vocab]``."""
         return self.model.get_output_embeddings()(hidden)
 
+    def call_logits(self, hidden: torch.Tensor, segment_ids: torch.Tensor) -> torch.Tensor:
+        """The call head on the last position before the evidence segment: ``[B, L, D], [B, L] -> [B, 2]``.
+
+        That position is the last instruction, image or state position of
+        each (left-padded) prompt; the attention being causal, its hidden
+        state is the same with and without a caption.
+
+        Raises:
+            RuntimeError: when the policy was built without ``tool_calls=True``.
+        """
+        if self.call_head is None:
+            raise RuntimeError("this policy has no call head: build it with InContextVLA(..., tool_calls=True).")
+        prefix = (segment_ids == SEGMENT_INSTRUCTION) | (segment_ids == SEGMENT_IMAGE) | (segment_ids == SEGMENT_STATE)
+        positions = torch.arange(segment_ids.shape[-1], device=segment_ids.device)
+        last = torch.where(prefix, positions, torch.full_like(positions, -1)).amax(-1)  # [B]
+        rows = torch.arange(hidden.shape[0], device=hidden.device)
+        return self.call_head(hidden[rows, last.to(hidden.device)])
+
     def _teacher_forced_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
         keys = self._tensor_keys
         hint = "Build the prompts with PromptTransform(policy.prompt_builder, scheme=...) (train-sft does it on the buffer)"
@@ -635,6 +752,9 @@ class InContextVLA(VLAWrapperBase):
             _observations=(images, states),
         )
         self._text_logits = self.text_logits(outputs.get("hidden")).reshape(*batch_shape, length, -1)
+        if self.call_head is not None and self._want_call:
+            self._call_logits = self.call_logits(outputs.get("hidden"), segments.reshape(-1, length).to(images.device))
+            self._call_logits = self._call_logits.reshape(*batch_shape, 2)
         return outputs.get("action_logits").reshape(*batch_shape, self.chunk_size, self.action_dim, -1)
 
     def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -650,7 +770,9 @@ class InContextVLA(VLAWrapperBase):
             if self._in_forward:
                 logits, texts = self._generate_and_act(images, states, instructions)
                 self._generated = texts
-                return logits.reshape(*batch_shape, *logits.shape[1:])
+                logits = logits.reshape(*batch_shape, *logits.shape[1:])
+                self._decode_logits = logits
+                return logits
             captions = self._strings(
                 flat, self._tensor_keys.generated_caption, batch, "generated_caption_key",
                 "Gen-CoT log-probs are computed on the evidence the policy wrote in forward",
@@ -664,8 +786,35 @@ class InContextVLA(VLAWrapperBase):
         segments = prompts.get(SEGMENT_IDS_KEY).to(images.device)
         embeds = self._embed_inputs(images, states, prompts.get(INPUT_IDS_KEY).to(images.device), segments)
         hidden = self._run(embeds, mask, self._positions(mask))
+        if self.call_head is not None and self._want_call:
+            self._call_logits = self.call_logits(hidden, segments).reshape(*batch_shape, 2)
         logits = self.token_head(hidden[:, -self.num_action_tokens :])
-        return logits.reshape(*batch_shape, self.chunk_size, self.action_dim, -1)
+        logits = logits.reshape(*batch_shape, self.chunk_size, self.action_dim, -1)
+        if self._in_forward:
+            self._decode_logits = logits
+        return logits
+
+    def decode_local_mean(self, logits: torch.Tensor) -> torch.Tensor:
+        """The ``"local-mean"`` chunk of action logits ``[*B, H, A, num_bins]``: ``[*B, H, A]``.
+
+        Per action dimension: the bin-probability-weighted mean of the bin
+        centres within ``decode_window`` bins of the most likely bin.
+
+        Examples:
+            >>> policy = InContextVLA(action_dim=1, chunk_size=1, num_bins=5, hidden_size=32, num_layers=1,
+            ...                       num_heads=2, action_decode="local-mean", decode_window=1)
+            >>> probs = torch.tensor([0.0, 0.0, 0.5, 0.25, 0.25])  # bin centres -0.8, -0.4, 0, 0.4, 0.8
+            >>> round(float(policy.decode_local_mean(probs.log().reshape(1, 1, 1, 5))), 4)  # (0.5*0 + 0.25*0.4) / 0.75
+            0.1333
+        """
+        num_bins = logits.shape[-1]
+        bins = torch.arange(num_bins, device=logits.device)
+        centres = self.action_tokenizer.decode(bins.unsqueeze(-1).expand(num_bins, self.action_dim))  # [bins, A]
+        centres = centres.transpose(0, 1).to(logits.device, torch.float32)  # [A, bins]
+        probs = logits.float().softmax(-1)
+        near = (bins - logits.argmax(-1, keepdim=True)).abs() <= self.decode_window
+        weights = torch.where(near, probs, torch.zeros_like(probs))
+        return (weights * centres).sum(-1) / weights.sum(-1).clamp_min(1e-12)
 
     # -- Gen-CoT ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -694,7 +843,7 @@ class InContextVLA(VLAWrapperBase):
         sample = (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM
         done = torch.zeros(batch, dtype=torch.bool, device=device)
         written = []
-        embed_layer = self.model.get_input_embeddings()
+        embed_layer = self._embed_tokens
         for step in range(max_new):
             logits = self.text_logits(last).float()
             logits[:, banned] = -torch.inf
@@ -731,13 +880,33 @@ class InContextVLA(VLAWrapperBase):
         """
         self._generated = None
         self._text_logits = None
+        self._decode_logits = None
+        self._call_logits = None
+        self._want_call = True
         self._in_forward = True
         self._teacher_forced = bool(logits_only or self.logits_only)
+        teacher_forced = self._teacher_forced
         try:
             out = super().forward(tensordict, logits_only=logits_only, **kwargs)
+            decode_logits = self._decode_logits
+            call_logits = self._call_logits
         finally:
             self._in_forward = False
+            self._want_call = False
             self._teacher_forced = False
+            self._decode_logits = None
+            self._call_logits = None
+        if call_logits is not None:
+            self._write_call(out, call_logits, sample=not teacher_forced)
+        chunk_key = self._tensor_keys.action_chunk
+        if (
+            self.action_decode == "local-mean"
+            and decode_logits is not None
+            and self.num_samples is None
+            and (interaction_type() or self.default_interaction_type) != InteractionType.RANDOM
+            and out.get(chunk_key, None) is not None
+        ):
+            out.set(chunk_key, self.decode_local_mean(decode_logits.detach()))
         if self._text_logits is not None:
             text_logits, self._text_logits = self._text_logits, None
             out.set(self._tensor_keys.text_logits, text_logits)
@@ -754,6 +923,42 @@ class InContextVLA(VLAWrapperBase):
                 out.set(key, NonTensorStack.from_list(nested))
         return out
 
+    def _write_call(self, out: TensorDictBase, call_logits: torch.Tensor, *, sample: bool) -> None:
+        """Write the call logits and, for an acting pass, the call token and its log-probability."""
+        keys = self._tensor_keys
+        out.set(keys.tool_call_logits, call_logits)
+        if not sample:
+            return
+        log_probs = call_logits.float().log_softmax(-1)
+        if (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM:
+            token = torch.distributions.Categorical(logits=call_logits.detach().float()).sample()
+        else:
+            token = call_logits.detach().argmax(-1)
+        out.set(keys.tool_call, token)
+        out.set(keys.tool_call_log_prob, log_probs.gather(-1, token.unsqueeze(-1)).squeeze(-1))
+
+    def log_prob(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+        """Recompute the log-probs of stored action tokens (torchrl's ``log_prob``), and of the stored call.
+
+        With ``tool_calls=True`` and a call token at ``schema.TOOL_CALL_KEY``
+        the call's log-probability is written too (from the same pass: the
+        call logits never see the stored caption), whenever the action
+        logits are recomputed (not read from the tensordict).
+        """
+        self._call_logits = None
+        self._want_call = True
+        try:
+            out = super().log_prob(tensordict, **kwargs)
+            call_logits = self._call_logits
+        finally:
+            self._want_call = False
+            self._call_logits = None
+        token = tensordict.get(self._tensor_keys.tool_call, None)
+        if call_logits is not None and token is not None:
+            log_probs = call_logits.float().log_softmax(-1)
+            out.set(self._tensor_keys.tool_call_log_prob, log_probs.gather(-1, token.long().unsqueeze(-1)).squeeze(-1))
+        return out
+
     # -- checkpoints --------------------------------------------------------------------------
     def config_dict(self) -> dict:
         """Everything :meth:`from_pretrained` needs to rebuild the module (JSON-serialisable)."""
@@ -767,6 +972,11 @@ class InContextVLA(VLAWrapperBase):
             "action_low": self.action_tokenizer.low.tolist(),
             "action_high": self.action_tokenizer.high.tolist(),
             "state_dim": self.state_dim,
+            "state_mean": self.state_mean.tolist() if self.normalize_state else None,
+            "state_std": self.state_std.tolist() if self.normalize_state else None,
+            "action_decode": self.action_decode,
+            "decode_window": self.decode_window,
+            "number_embedding": self.number_embedding is not None,
             "max_length": self.max_length,
             "truncation": self.truncation,
             "evidence": self.evidence,
@@ -775,6 +985,7 @@ class InContextVLA(VLAWrapperBase):
             "log_probs_mode": self.log_probs_mode,
             "output_mode": self.output_mode,
             "default_interaction_type": self.default_interaction_type.name,
+            "tool_calls": self.tool_calls,
             "keys": {
                 "image_key": _key_json(keys.image),
                 "state_key": _key_json(keys.state),
@@ -869,6 +1080,12 @@ class InContextVLA(VLAWrapperBase):
             "action_low": config["action_low"],
             "action_high": config["action_high"],
             "state_dim": config["state_dim"],
+            # absent from checkpoints written before these options existed
+            "state_mean": config.get("state_mean"),
+            "state_std": config.get("state_std"),
+            "action_decode": config.get("action_decode", "argmax"),
+            "decode_window": config.get("decode_window", 4),
+            "number_embedding": config.get("number_embedding", False),
             "max_length": config["max_length"],
             "truncation": config["truncation"],
             "evidence": config["evidence"],
@@ -877,6 +1094,7 @@ class InContextVLA(VLAWrapperBase):
             "log_probs_mode": config["log_probs_mode"],
             "output_mode": config["output_mode"],
             "default_interaction_type": InteractionType[config["default_interaction_type"]],
+            "tool_calls": config.get("tool_calls", False),
             **{name: _key_from_json(value) for name, value in config["keys"].items()},
         }
         kwargs.update(overrides)

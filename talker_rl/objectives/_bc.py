@@ -32,6 +32,16 @@ Terms, per sample ``b`` (``nll`` = negative log-likelihood):
 * ``loss_text`` (schemes ``inject-supervise-text`` and ``generate`` only):
   the evidence tokens, the language term of Eq. 2, times ``text_coef``.
 
+* ``loss_call`` (``call_coef > 0`` only): the cross-entropy of the policy's
+  2-way call logits ``call_logits`` ``[*B, 2]`` against the call target
+  ``call_target`` (default ``schema.KEYFRAME_KEY``, bool ``[*B, 1]`` or
+  ``[*B]``: the demos' keyframes become tool calls, 1 = call), times
+  ``call_coef``; one token per sample, so both normalizations give the
+  per-sample cross-entropy. The actor must write the call logits in its
+  teacher-forced pass (``InContextVLA(..., tool_calls=True)`` does, from the
+  positions before the evidence segment: the caption of the keyframe rows is
+  in the prompt, but the call logit never sees it).
+
 ``normalization`` says how the token terms of a group are combined:
 
 * ``"group_mean"`` (default): the mean over the supervised tokens of the
@@ -45,13 +55,23 @@ Terms, per sample ``b`` (``nll`` = negative log-likelihood):
 ``reduction``: ``"mean"`` (default) and ``"sum"`` give scalars, ``"none"``
 gives ``[*B]``.
 
+``label_sigma`` (bins, default 0): with ``label_sigma > 0`` an action token's
+target is not the one-hot label bin but a discretised Gaussian of that standard
+deviation centred on it (the "HL-Gauss" histogram loss of Imani & White 2018
+and Farebrother et al. 2024), so that predicting a neighbouring bin costs less
+than a far one: the action bins are ordered values, not unrelated classes. The
+nll becomes the cross-entropy ``-sum_j q_j log p_j``; separators and evidence
+tokens keep their one-hot targets.
+
 Diagnostics (detached scalars over the batch, never losses):
 
 * ``action_accuracy``: fraction of supervised action tokens whose argmax bin is the label.
+* ``action_bin_error``: mean absolute distance in bins between the argmax and the label of the supervised action tokens.
 * ``separator_accuracy``: fraction of supervised separators predicted exactly.
 * ``text_accuracy``: fraction of supervised evidence tokens predicted exactly (0 under scheme (c)).
 * ``num_action_tokens``: supervised action tokens plus separators.
 * ``num_text_tokens``: supervised evidence tokens (0 under scheme (c)).
+* ``call_accuracy`` (``call_coef > 0`` only): fraction of samples whose argmax call decision is the target.
 """
 from __future__ import annotations
 
@@ -92,10 +112,15 @@ class MaskedBCLoss(LossModule):
         reduction (str): ``"none"``, ``"mean"`` or ``"sum"`` over the batch. Defaults to ``"mean"``.
         normalization (str): ``"group_mean"`` (token mean per group, the
             default) or ``"sum"`` (Eq. 2: sum over the supervised tokens).
+        label_sigma (float): standard deviation in bins of the Gaussian
+            action targets (0, the default: one-hot; see the module docstring).
+        call_coef (float): weight of ``loss_call``, the call-token term (0,
+            the default: not computed, nothing about calls is read).
 
     Raises:
         ValueError: on an unknown scheme, reduction or normalization, a
-            negative ``text_coef``, or ``use_text_logits=False`` with a text scheme.
+            negative ``text_coef``, ``label_sigma`` or ``call_coef``, or
+            ``use_text_logits=False`` with a text scheme.
 
     Examples:
         >>> import torch
@@ -121,6 +146,15 @@ class MaskedBCLoss(LossModule):
         >>> loss.reduction = "none"
         >>> loss(td)["loss_action"].shape
         torch.Size([2])
+
+        Teaching the call token (a policy with a call head; the keyframes are the calls):
+
+        >>> caller = InContextVLA(action_dim=2, chunk_size=2, hidden_size=32, num_layers=1, num_heads=2,
+        ...                       image_patch_size=4, image_grid_size=2, tool_calls=True)
+        >>> td["evidence", "keyframe"] = torch.tensor([[True], [False]])
+        >>> out = MaskedBCLoss(caller, scheme="inject-supervise-text", call_coef=0.5)(td)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_")), out["loss_call"].shape
+        (['loss_action', 'loss_call', 'loss_text'], torch.Size([]))
     """
 
     @dataclass
@@ -134,6 +168,10 @@ class MaskedBCLoss(LossModule):
             text_logits: written by the actor, ``[*B, L, vocab]`` (not read
                 with ``use_text_logits=False``). Defaults to ``("prompt", "text_logits")``.
             labels, label_mask, segment_ids: the prompts ``[*B, L]`` (text terms only).
+            call_target: the call targets, bool or 0/1 ``[*B, 1]`` or ``[*B]``
+                (read only with ``call_coef > 0``). Defaults to ``("evidence", "keyframe")``.
+            call_logits: written by the actor, ``[*B, 2]`` (read only with
+                ``call_coef > 0``). Defaults to ``("tool_call", "logits")``.
         """
 
         action_target: NestedKey = schema.ACTION_TOKENS_KEY
@@ -143,6 +181,8 @@ class MaskedBCLoss(LossModule):
         labels: NestedKey = schema.LABELS_KEY
         label_mask: NestedKey = schema.LABEL_MASK_KEY
         segment_ids: NestedKey = schema.SEGMENT_IDS_KEY
+        call_target: NestedKey = schema.KEYFRAME_KEY
+        call_logits: NestedKey = schema.TOOL_CALL_LOGITS_KEY
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -150,10 +190,13 @@ class MaskedBCLoss(LossModule):
         "loss_action",
         "loss_text",
         "action_accuracy",
+        "action_bin_error",
         "separator_accuracy",
         "text_accuracy",
         "num_action_tokens",
         "num_text_tokens",
+        "loss_call",
+        "call_accuracy",
     ]
     actor_network: TensorDictModule
     actor_network_params: TensorDictParams
@@ -168,6 +211,8 @@ class MaskedBCLoss(LossModule):
         reduction: Literal["none", "mean", "sum"] = "mean",
         normalization: Literal["group_mean", "sum"] = "group_mean",
         use_text_logits: bool = True,
+        label_sigma: float = 0.0,
+        call_coef: float = 0.0,
     ) -> None:
         super().__init__()
         if scheme not in SCHEMES:
@@ -184,6 +229,12 @@ class MaskedBCLoss(LossModule):
                 f"use_text_logits=False (an action-only policy) cannot supervise evidence text (scheme={scheme!r}); "
                 "use scheme='inject-action-only' or a policy that writes text logits."
             )
+        if not float(label_sigma) >= 0:
+            raise ValueError(f"label_sigma must be >= 0 bins (0: one-hot targets), got {label_sigma}.")
+        self.label_sigma = float(label_sigma)
+        if not float(call_coef) >= 0:
+            raise ValueError(f"call_coef must be >= 0 (0: no call-token term), got {call_coef}.")
+        self.call_coef = float(call_coef)
         self.use_text_logits = bool(use_text_logits)
         self.text_coef = float(text_coef)
         self.reduction = reduction
@@ -205,6 +256,8 @@ class MaskedBCLoss(LossModule):
         read = [*self.actor_network.in_keys, keys.action_target, keys.action_is_pad]
         if self.use_text_logits:
             read += [keys.labels, keys.label_mask, keys.segment_ids]
+        if self.call_coef > 0:
+            read.append(keys.call_target)
         return list(dict.fromkeys(read))
 
     # -- helpers (shape checks only: no data-dependent branch) -------------------------------
@@ -226,6 +279,12 @@ class MaskedBCLoss(LossModule):
         if self.reduction == "sum":
             return per_sample.sum()
         return per_sample
+
+    def _soft_targets(self, labels: torch.Tensor, num_bins: int) -> torch.Tensor:
+        """Discretised Gaussian targets ``[*B, H, A, num_bins]`` centred on the label bins."""
+        bins = torch.arange(num_bins, device=labels.device, dtype=torch.float32)
+        logits = -0.5 * ((bins - labels.unsqueeze(-1).float()) / self.label_sigma) ** 2
+        return logits.softmax(-1)
 
     # -- the loss -----------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -254,6 +313,18 @@ class MaskedBCLoss(LossModule):
                 )
             weights = weights & ~is_pad.bool().unsqueeze(-1)
 
+        call_target = None
+        if self.call_coef > 0:
+            call_target = self._get(
+                tensordict, keys.call_target, "call_target",
+                "Add the call targets [*B, 1] (the demos' keyframes: annotate them with the evidence pipeline)",
+            )
+            if tuple(call_target.shape) not in (batch_shape, (*batch_shape, 1)):
+                raise ValueError(
+                    f"{keys.call_target!r} (call_target) must be shaped [*B] or [*B, 1] with *B = {list(batch_shape)}, "
+                    f"got {tuple(call_target.shape)}."
+                )
+            call_target = (call_target.reshape(batch_shape) != 0).long()  # bool or 0/1 -> class 0 (act) / 1 (call)
         data = tensordict.copy()
         with self.actor_network_params.to_module(self.actor_network):
             if self._call_logits_only:
@@ -272,13 +343,18 @@ class MaskedBCLoss(LossModule):
         # Action tokens: the labels at unsupervised (padded) steps are replaced before use.
         action_labels = torch.where(weights, target, torch.zeros_like(target))
         log_probs = action_logits.float().log_softmax(-1)
-        action_nll = -log_probs.gather(-1, action_labels.unsqueeze(-1)).squeeze(-1)
+        if self.label_sigma > 0:
+            action_nll = -(self._soft_targets(action_labels, log_probs.shape[-1]) * log_probs).sum(-1)
+        else:
+            action_nll = -log_probs.gather(-1, action_labels.unsqueeze(-1)).squeeze(-1)
         # select, not multiply: a non-finite logit at an unsupervised step must not reach the loss
         action_nll = torch.where(weights, action_nll, torch.zeros_like(action_nll))
         sum_dims = (-2, -1)
         action_sum = action_nll.sum(sum_dims)
         action_count = weights.sum(sum_dims)
-        action_hits = ((action_logits.argmax(-1) == action_labels) & weights).sum()
+        predicted = action_logits.argmax(-1)
+        action_hits = ((predicted == action_labels) & weights).sum()
+        bin_error = torch.where(weights, (predicted - action_labels).abs(), torch.zeros_like(action_labels)).sum()
 
         zeros = torch.zeros(batch_shape, device=action_sum.device)
         sep_sum, sep_count, text_sum, text_count = zeros, zeros.long(), zeros, zeros.long()
@@ -323,8 +399,24 @@ class MaskedBCLoss(LossModule):
         out = {"loss_action": self._reduce(action_sum + sep_sum, group_count)}
         if self.supervises_text:
             out["loss_text"] = self.text_coef * self._reduce(text_sum, text_count)
+        if call_target is not None:
+            call_logits = self._get(
+                data, keys.call_logits, "call_logits",
+                f"The actor {type(self.actor_network).__name__} must write the call logits [*B, 2] in its teacher-forced "
+                "pass (build InContextVLA with tool_calls=True)",
+            )
+            if tuple(call_logits.shape) != (*batch_shape, 2):
+                raise ValueError(
+                    f"call logits must be shaped [*B, 2] = {[*batch_shape, 2]}, got {tuple(call_logits.shape)}."
+                )
+            call_log_probs = call_logits.float().log_softmax(-1)
+            call_nll = -call_log_probs.gather(-1, call_target.unsqueeze(-1)).squeeze(-1)
+            out["loss_call"] = self.call_coef * self._reduce(call_nll, torch.ones_like(call_target))
+            with torch.no_grad():
+                out["call_accuracy"] = (call_logits.argmax(-1) == call_target).float().mean()
         with torch.no_grad():
             out["action_accuracy"] = action_hits.float() / action_count.sum().clamp(min=1)
+            out["action_bin_error"] = bin_error.float() / action_count.sum().clamp(min=1)
             out["separator_accuracy"] = sep_hits.float() / sep_count.sum().clamp(min=1)
             out["text_accuracy"] = text_hits.float() / text_count.sum().clamp(min=1)
             out["num_action_tokens"] = group_count.sum().float()

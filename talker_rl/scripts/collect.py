@@ -20,6 +20,15 @@ Metrics (logged per episode through a TorchRL logger, step = episode index):
 
 The returned summary also gives ``bytes`` (the demo directory on disk, logs
 excluded) and ``bytes_per_step``.
+
+Data safety: an existing ``--out`` is resumed (same ``--env`` and ``--seed``),
+never overwritten; a non-empty folder that is not a demo directory is
+refused; ``--overwrite`` moves the old folder aside to
+``<out>.old-<timestamp>`` and starts over. The env is built before anything is
+written, so a command that fails on its env (or before its first episode)
+leaves nothing that refuses its corrected form. Killed at any point
+(``SIGKILL`` included) and started again, the run ends with every episode
+exactly once (see :class:`~talker_rl.data.DemoWriter`).
 """
 from __future__ import annotations
 
@@ -62,6 +71,14 @@ class CollectConfig:
     """how many episodes (the first ones) to also save as MP4 under <out>/videos"""
     logger: Literal["csv", "tensorboard", "none"] = "csv"
     """TorchRL logger for per-episode metrics (written under <out>/logs)"""
+    expert_yaw: Literal["align", "nearest", "none"] = "align"
+    """robosuite expert: turn the hand to the object's yaw (align), the smaller turn (nearest) or not at all (none)"""
+    expert_grasp_steps: int = 12
+    """robosuite expert: steps the gripper closes before lifting (5 keeps every grasp step visible in the finger state)"""
+    expert_descend_tol: float = 0.006
+    """robosuite expert: the grasp starts within this distance (m) of the grasp point"""
+    overwrite: bool = False
+    """start over: move an existing --out aside to <out>.old-<timestamp> (default: resume it)"""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -72,8 +89,24 @@ class CollectConfig:
             raise ValueError(f"max_steps must be >= 0 (0 = env default), got {self.max_steps}.")
         if self.videos < 0:
             raise ValueError(f"videos must be >= 0, got {self.videos}.")
+        if self.expert_grasp_steps < 1 or self.expert_descend_tol <= 0:
+            raise ValueError(
+                f"expert_grasp_steps must be >= 1 and expert_descend_tol > 0, got "
+                f"{self.expert_grasp_steps} and {self.expert_descend_tol}."
+            )
+        if not self.env.startswith("robosuite:") and self.expert_options():
+            raise ValueError(
+                f"--expert-yaw/--expert-grasp-steps/--expert-descend-tol drive the robosuite expert only, "
+                f"got env={self.env!r}; drop them for this env."
+            )
         if not self.out:
             self.out = str(Path("demos") / self.env.replace(":", "-").replace("/", "-"))
+
+    def expert_options(self) -> dict:
+        """The robosuite expert options that differ from :class:`RobosuiteExpert`'s defaults."""
+        options = {"yaw": self.expert_yaw, "grasp_steps": self.expert_grasp_steps, "descend_tol": self.expert_descend_tol}
+        defaults = {"yaw": "align", "grasp_steps": 12, "descend_tol": 0.006}
+        return {k: v for k, v in options.items() if v != defaults[k]}
 
 
 def _make_logger(kind: str, out: Path):
@@ -88,13 +121,52 @@ def _make_logger(kind: str, out: Path):
     return CSVLogger(exp_name="collect", log_dir=str(out / "logs"))
 
 
+# What a demo directory written by collect may hold (anything else: a foreign folder).
+_DEMO_ENTRIES = {"manifest.json", "episodes", "storage", "storage.new", "storage.old", "logs", "videos",
+                 "annotation.json", "manifest.tmp"}
+
+
+def check_output(config: CollectConfig) -> Path | None:
+    """Refuse an ``--out`` that is a file or a non-empty folder other than a demo directory.
+
+    Returns:
+        The folder's new place when ``--overwrite`` moved an existing one aside, else ``None``.
+
+    Raises:
+        NotADirectoryError: when ``--out`` is a file.
+        ValueError: when ``--out`` is a non-empty folder that is not a demo
+            directory (without ``--overwrite``).
+    """
+    from talker_rl.scripts._safety import move_aside
+
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: is a file, expected a folder.")
+    if not out.is_dir() or not any(out.iterdir()):
+        return None
+    if config.overwrite:
+        return move_aside(out)
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in _DEMO_ENTRIES and not p.name.startswith("."))
+    if foreign:
+        raise ValueError(
+            f"--out {out} is a non-empty folder that is not a demo directory (it holds {', '.join(foreign[:5])}); "
+            "pass an empty or new folder, or --overwrite to move it aside and start there."
+        )
+    return None
+
+
 def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     """Play and store the missing episodes of ``config.out``; return a summary.
 
     Returns:
         ``{"out", "episodes", "new_episodes", "success_rate", "steps", "videos",
-        "seconds", "bytes", "bytes_per_step"}``; ``bytes`` counts every file
-        under ``out`` except the logs (videos included).
+        "seconds", "bytes", "bytes_per_step", "moved_aside"}``; ``bytes`` counts every file
+        under ``out`` except the logs (videos included); ``moved_aside`` is
+        where ``--overwrite`` moved the old folder (or ``None``).
+
+    Raises:
+        ValueError: for an unknown env, or an ``--out`` holding demos of
+            another env / seed or foreign files (see :func:`check_output`).
     """
     from tqdm.auto import tqdm
 
@@ -105,7 +177,17 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     from talker_rl import schema
 
     out = Path(config.out)
-    writer = DemoWriter(out, env_name=config.env, seed=config.seed)
+    if not config.overwrite and (out / "manifest.json").is_file():
+        # refuse another env / seed before the (slow) env is built; DemoWriter checks it again
+        from talker_rl.data._demos import _read_json
+
+        previous = _read_json(out / "manifest.json")
+        if previous.get("episodes") and (previous.get("env"), previous.get("seed")) != (config.env, config.seed):
+            raise ValueError(
+                f"{out} holds demos of env={previous.get('env')!r} seed={previous.get('seed')!r}, not "
+                f"env={config.env!r} seed={config.seed!r}. Use another --out, the same --env/--seed to resume, "
+                "or --overwrite to move them aside and start over."
+            )
     env_kwargs = {
         "image_size": config.image_size,
         "depth": config.depth,
@@ -114,8 +196,15 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     }
     if config.max_steps:
         env_kwargs["max_episode_steps"] = config.max_steps
+    # the env first: an unknown or broken env fails before anything is written
     env = make_env(config.env, **env_kwargs)
-    expert = make_expert(env)
+    try:
+        expert = make_expert(env, **config.expert_options())
+        moved = check_output(config)
+        writer = DemoWriter(out, env_name=config.env, seed=config.seed)
+    except BaseException:
+        env.close()
+        raise
     logger = _make_logger(config.logger, out)
     if logger is not None:
         logger.log_hparams(asdict(config))
@@ -165,6 +254,7 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
         "seconds": time.perf_counter() - start,
         "bytes": size,
         "bytes_per_step": size / max(steps, 1),
+        "moved_aside": None if moved is None else str(moved),
     }
 
 

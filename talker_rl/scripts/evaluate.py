@@ -2,8 +2,10 @@
 
 Reads top to bottom: the arguments, then :func:`run`, which calls
 :func:`talker_rl.evaluation.evaluate` (the protocol is documented there:
-seeds ``seed + i``, ``--num-envs`` workers of a torchrl ``SerialEnv`` that
-give the same episodes for any number of workers, chunk execution through
+seeds ``seed + i``, ``--num-envs`` workers of a torchrl ``SerialEnv``
+(``--env-backend serial``) or ``ParallelEnv`` (``--env-backend parallel``, one
+process per worker) that give the same episodes for any number of workers and
+either backend, chunk execution through
 :class:`~talker_rl.transforms.ChunkExecution`, evidence from the checkpoint's
 ``evidence.json``, warm-up excluded from the decision latency), writes
 ``<out>/results.json`` (per episode: ``success``, ``steps``, ``decisions``,
@@ -51,7 +53,9 @@ class EvalConfig:
     image_size: int = 0
     """evidence camera size (0: that of the training demos); must match training"""
     num_envs: int = 1
-    """env workers (torchrl SerialEnv) playing the episodes in waves; results do not depend on it"""
+    """env workers playing the episodes in waves; results do not depend on it"""
+    env_backend: Literal["serial", "parallel"] = "serial"
+    """serial: the workers in one process (torchrl SerialEnv); parallel: one process each (ParallelEnv, forkserver)"""
     videos: int = 0
     """episodes per task (the first ones) saved as MP4 with evidence overlays"""
     video_scale: int = 3
@@ -72,6 +76,13 @@ class EvalConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
         if self.evidence not in ("auto", "pipeline", "none"):
             raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['auto', 'pipeline', 'none'].")
+        if self.env_backend not in ("serial", "parallel"):
+            raise ValueError(f"Unknown env_backend {self.env_backend!r}. Available: ['serial', 'parallel'].")
+        if self.env_backend == "parallel" and self.videos:
+            raise ValueError(
+                f"videos={self.videos} needs --env-backend serial (the frames are recorded in the worker envs, which "
+                "ParallelEnv keeps in other processes); pass --videos 0 or --env-backend serial."
+            )
 
 
 def run(config: EvalConfig) -> dict:
@@ -90,8 +101,8 @@ def run(config: EvalConfig) -> dict:
         run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir
         label = (config.env or "default").replace(":", "-").replace(",", "+")
         out = str(run_dir / f"eval-{label}-seed{config.seed}")
-    options = {k: v for k, v in asdict(config).items() if k not in ("policy", "out", "threads")}
-    results = evaluate(config.policy, out=out, progress=True, **options)
+    options = {k: v for k, v in asdict(config).items() if k not in ("policy", "out", "threads", "env_backend")}
+    results = evaluate(config.policy, out=out, progress=True, backend=config.env_backend, **options)
     summary = {k: v for k, v in results.items() if k != "episodes"}
     summary["results"] = str(Path(out) / "results.json")
     return summary

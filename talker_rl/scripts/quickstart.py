@@ -53,13 +53,13 @@ class QuickstartConfig:
     """env name as family:task (see `talker-rl envs`)"""
     out: str = "runs/quickstart"
     """output directory (demos, policies, evaluations, report.md)"""
-    demos: int = 20
+    demos: int = 50
     """scripted demonstrations to collect"""
-    image_size: int = 96
+    image_size: int = 84
     """evidence camera size in pixels (demos, training and evaluation)"""
     steps: int = 2000
     """train-sft optimizer steps per policy"""
-    batch_size: int = 16
+    batch_size: int = 32
     """train-sft batch size"""
     chunk_size: int = 8
     """actions per decision"""
@@ -68,7 +68,21 @@ class QuickstartConfig:
     eval_seed: int = 10000
     """base seed of the evaluation episodes (held out from the demo seeds)"""
     max_steps: int = 120
-    """policy steps per evaluation episode (0: the env's horizon; the Lift expert needs about 60)"""
+    """policy steps per evaluation episode (0: the env's horizon; the Lift expert needs about 45)"""
+    replan_every: int = 4
+    """env steps between policy decisions at evaluation (0: execute the whole chunk)"""
+    markov_expert: bool = True
+    """robosuite: the expert that never turns the hand and lifts while the fingers still close, so every grasp step is visible to the policy (docs/recipe.md)"""
+    normalize_state: bool = True
+    """z-score the proprio state with the demos' statistics (train-sft --normalize-state)"""
+    label_sigma: float = 2.0
+    """std in bins of the Gaussian action targets (train-sft --label-sigma; 0: one-hot)"""
+    action_decode: str = "local-mean"
+    """greedy readout of the action bins (train-sft --action-decode)"""
+    number_embedding: bool = True
+    """value-aware embeddings of the caption's numbers (train-sft --number-embedding), both policies"""
+    parallel_train: bool = True
+    """train the policies at the same time, one process and one thread each (2+ cores)"""
     hidden_size: int = 64
     """width of the policy's language model (train-sft --hidden-size)"""
     num_layers: int = 2
@@ -95,6 +109,10 @@ class QuickstartConfig:
             raise ValueError(f"hidden_size must be even (2 attention heads), got {self.hidden_size}.")
         if self.image_size < 16:
             raise ValueError(f"image_size must be >= 16 pixels, got {self.image_size}.")
+        if self.action_decode not in ("argmax", "local-mean"):
+            raise ValueError(f"Unknown action_decode {self.action_decode!r}. Available: ['argmax', 'local-mean'].")
+        if not self.label_sigma >= 0:
+            raise ValueError(f"label_sigma must be >= 0 bins, got {self.label_sigma}.")
 
 
 def _interval(task: dict) -> str:
@@ -103,7 +121,7 @@ def _interval(task: dict) -> str:
 
 
 def format_report(config: QuickstartConfig, results: dict[str, dict], engine: dict, *, video: str | None,
-                  seconds: dict[str, float]) -> str:
+                  seconds: dict[str, float], probe: dict | None = None) -> str:
     """The Markdown of ``report.md``: result table, video, data-engine table, settings.
 
     Args:
@@ -114,6 +132,8 @@ def format_report(config: QuickstartConfig, results: dict[str, dict], engine: di
     Keyword Args:
         video (str, optional): path of the overlay video, relative to the report.
         seconds (dict[str, float]): wall time per stage.
+        probe (dict, optional): the In-Context policy's counterfactual-evidence probe
+            (:func:`~talker_rl.evaluation.counterfactual_probe`).
 
     Examples:
         >>> task = {"episodes": 10, "successes": 5, "success_rate": 0.5, "ci95": [0.237, 0.763], "mean_steps": 90.0,
@@ -154,6 +174,18 @@ def format_report(config: QuickstartConfig, results: dict[str, dict], engine: di
         "held a non-empty caption (keyframes fall on decisions, so each keyframe's caption is read once).",
         "",
     ]
+    if probe:
+        lines += [
+            "## Does In-Context read its evidence? (counterfactual probe)",
+            "",
+            f"At step 0 of each of the {probe['pairs']} demos, the target object was moved in the evidence to where "
+            "the next demo had it (the gripper and the image unchanged) and the caption re-rendered. Follow "
+            "(least-squares slope of the policy's first-chunk translation change on the expert's): "
+            f"**{probe['follow']:.2f}** (1 = moves as the expert would, 0 = ignores the caption); moved toward the "
+            f"described location in {100 * probe['toward']:.0f} % of pairs; mean response {probe['response']:.3f} "
+            f"vs expert shift {probe['expert_shift']:.3f} (action units). BC reads no caption: 0 by construction.",
+            "",
+        ]
     if video:
         lines += [
             "## Overlay video",
@@ -173,6 +205,42 @@ def format_report(config: QuickstartConfig, results: dict[str, dict], engine: di
     return "\n".join(lines)
 
 
+def _train_job(config, progress: bool, position: int) -> dict:
+    from talker_rl.scripts.train_sft import run as train
+
+    return train(config, progress=progress, progress_position=position)
+
+
+def _train_all(jobs: dict, *, parallel: bool, progress: bool) -> dict[str, dict]:
+    """Run the train-sft jobs, at the same time in one process each (one thread each) when asked and possible."""
+    import dataclasses
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = min(len(jobs), os.cpu_count() or 1)
+    if not parallel or workers < 2:
+        return {label: _train_job(job, progress, 0) for label, job in jobs.items()}
+    # forkserver: no fork of a process that may hold an EGL context (ENVIRONMENT.md)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
+        futures = {
+            label: pool.submit(_train_job, dataclasses.replace(job, threads=1), progress, position % workers)
+            for position, (label, job) in enumerate(jobs.items())
+        }
+        return {label: future.result() for label, future in futures.items()}
+
+
+def _probe(policy_dir: str, demos: Path, annotation) -> dict:
+    """The counterfactual-evidence probe of a trained In-Context policy at step 0 of every annotated demo."""
+    from talker_rl.data import make_sft_buffer
+    from talker_rl.evaluation import counterfactual_probe, episode_steps, load_policy
+
+    policy = load_policy(policy_dir)["policy"]
+    data = make_sft_buffer(demos, chunk_size=policy.chunk_size, action_tokenizer=policy.action_tokenizer,
+                           batch_size=1, captions="demos")
+    return counterfactual_probe(policy, episode_steps(data), annotation)
+
+
 def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     """Collect, annotate, train BC and In-Context (and Gen-CoT), evaluate, write ``report.md``.
 
@@ -188,7 +256,6 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     from talker_rl.evaluation import evaluate
     from talker_rl.scripts.collect import CollectConfig, collect
     from talker_rl.scripts.train_sft import TrainSFTConfig
-    from talker_rl.scripts.train_sft import run as train
 
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -198,9 +265,12 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
 
     tick = time.perf_counter()
     demos = out / "demos"
+    expert = {}
+    if config.markov_expert and config.env.startswith("robosuite:"):
+        expert = {"expert_yaw": "none", "expert_grasp_steps": 5, "expert_descend_tol": 0.012}
     collected = collect(
         CollectConfig(env=config.env, episodes=config.demos, out=str(demos), seed=config.seed,
-                      image_size=config.image_size, videos=0, logger="none"),
+                      image_size=config.image_size, videos=0, logger="none", **expert),
         progress=progress,
     )
     seconds["collect"] = time.perf_counter() - tick
@@ -219,32 +289,40 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
 
     model = _TINY_MODEL if config.tiny else {"hidden_size": config.hidden_size, "num_layers": config.num_layers,
                                               "num_heads": 2}
+    recipe = {"normalize_state": config.normalize_state, "label_sigma": config.label_sigma,
+              "action_decode": config.action_decode, "number_embedding": config.number_embedding}
     runs = {"BC": (demos, "inject-action-only", "bc", "none"),
             "In-Context": (out / "demos-annotated", "inject-action-only", "in-context", "demos")}
     if config.gen_cot:
         runs["Gen-CoT"] = (out / "demos-annotated", "generate", "gen-cot", "demos")
+    jobs = {
+        label: TrainSFTConfig(demos=str(data), scheme=scheme, evidence=evidence, out=str(out / name),
+                              steps=config.steps, batch_size=config.batch_size, chunk_size=config.chunk_size,
+                              seed=config.seed, warmup_steps=min(50, config.steps // 10),
+                              checkpoint_every=max(config.steps, 1), keep_checkpoints=1, logger="csv",
+                              threads=config.threads, **model, **recipe)
+        for label, (data, scheme, name, evidence) in runs.items()
+    }
+    tick = time.perf_counter()
+    trained = _train_all(jobs, parallel=config.parallel_train, progress=progress)
+    seconds["train"] = time.perf_counter() - tick
     results: dict[str, dict] = {}
     video = None
-    for label, (data, scheme, name, evidence) in runs.items():
-        tick = time.perf_counter()
-        trained = train(
-            TrainSFTConfig(demos=str(data), scheme=scheme, evidence=evidence, out=str(out / name), steps=config.steps,
-                           batch_size=config.batch_size, chunk_size=config.chunk_size, seed=config.seed,
-                           warmup_steps=min(50, config.steps // 10), checkpoint_every=max(config.steps, 1),
-                           keep_checkpoints=1, logger="csv", **model),
-            progress=progress,
-        )
-        seconds[f"train {label}"] = time.perf_counter() - tick
+    for label, (_, _, name, _) in runs.items():
         tick = time.perf_counter()
         results[label] = evaluate(
-            trained["policy"], env=config.env, episodes=config.eval_episodes, seed=config.eval_seed,
-            max_steps=config.max_steps, videos=1 if label == "In-Context" else 0, out=out / f"eval-{name}",
-            progress=progress,
+            trained[label]["policy"], env=config.env, episodes=config.eval_episodes, seed=config.eval_seed,
+            max_steps=config.max_steps, replan_every=config.replan_every,
+            videos=1 if label == "In-Context" else 0, out=out / f"eval-{name}", progress=progress,
         )
         seconds[f"eval {label}"] = time.perf_counter() - tick
         if label == "In-Context" and results[label]["videos"]:
             video = str(Path(results[label]["videos"][0]).relative_to(out))
-    report = format_report(config, results, engine, video=video, seconds=seconds)
+    tick = time.perf_counter()
+    probe = _probe(trained["In-Context"]["policy"], out / "demos-annotated", annotation)
+    (out / "probe.json").write_text(json.dumps(probe, indent=1))
+    seconds["probe"] = time.perf_counter() - tick
+    report = format_report(config, results, engine, video=video, seconds=seconds, probe=probe)
     (out / "report.md").write_text(report)
     return {
         "report": str(out / "report.md"),
@@ -252,6 +330,7 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
         "video": None if video is None else str(out / video),
         "data_engine": {k: v for k, v in engine.items() if k not in ("table", "examples")},
         "demo_success_rate": collected["success_rate"],
+        "probe": probe,
         "seconds": seconds,
         "table": report.split("## Results", 1)[1].split("Success-rate intervals", 1)[0].strip(),
     }

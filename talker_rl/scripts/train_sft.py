@@ -36,7 +36,24 @@ and the global RNG states (Python, NumPy, torch), the step in the manifest's
 metadata.
 Started again with the same arguments, the run continues from the latest
 checkpoint with the same batches, and its weights equal those of an
-uninterrupted run bit for bit.
+uninterrupted run bit for bit, also after a ``SIGKILL`` in the middle of a
+checkpoint write (checkpoints are staged and renamed into place; each one gets
+a ``digest.json`` of its files' sizes and SHA-256). A newest checkpoint that
+is corrupt (truncated or garbled file, unreadable manifest) is renamed
+``corrupt-step-...`` (kept on disk) and the run resumes from the newest intact
+one, with a warning (:func:`talker_rl.evaluation.load_latest_intact`). On
+resume, the CSV metrics logged after the checkpoint's step are dropped, so
+the curves hold each step once.
+
+Data safety: ``--no-resume`` on an ``--out`` that holds a run (a checkpoint,
+``policy/`` or logs) is refused; ``--overwrite`` moves the old run aside to
+``<out>.old-<timestamp>`` (nothing is deleted) and starts over. The run
+folder is relocatable: ``train_config.json`` is compared ignoring ``out``
+(and the arguments of ``_RESUMABLE``), with ``demos`` compared as resolved
+paths, and it is written only once every argument, the demos and the
+policy have been validated; a stored config blocks other arguments only
+while the folder holds a checkpoint to resume, so a failed start never
+blocks its corrected command.
 
 Metrics (logged every ``--log-every`` steps through a TorchRL logger,
 ``torchrl.record.loggers.get_logger``, under ``<out>/logs``; step = optimizer
@@ -45,6 +62,7 @@ plots them next to the CSV files):
     ``loss_action``: mean cross-entropy of the supervised action tokens and separators.
     ``loss_text``: mean cross-entropy of the evidence tokens, times ``--text-coef`` (schemes a/b).
     ``action_accuracy``: fraction of supervised action tokens predicted exactly (argmax).
+    ``action_bin_error``: mean distance in bins between the argmax and the label of the action tokens.
     ``separator_accuracy``: fraction of separators predicted exactly.
     ``text_accuracy``: fraction of evidence tokens predicted exactly (schemes a/b).
     ``grad_norm``: gradient norm before clipping.
@@ -71,7 +89,9 @@ __all__ = ["TrainSFTConfig", "run", "add_arguments", "latest_checkpoint"]
 
 _CONFIG = "train_config.json"
 # Arguments that may change between an interrupted run and its resumption.
-_RESUMABLE = {"steps", "resume", "logger", "log_every", "checkpoint_every", "keep_checkpoints", "threads"}
+_RESUMABLE = {"steps", "resume", "overwrite", "logger", "log_every", "checkpoint_every", "keep_checkpoints", "threads"}
+# Compared as resolved paths (a run folder that was moved, or a relative path given from elsewhere).
+_PATH_ARGS = ("demos", "backbone")
 
 
 @dataclass
@@ -128,6 +148,20 @@ class TrainSFTConfig:
     """patch size of the default image encoder"""
     image_grid_size: int = 4
     """image tokens per side of the default image encoder"""
+    encoder: Literal["patch", "conv-spatial-softmax"] = "patch"
+    """image encoder: patch (--image-patch-size, --image-grid-size) or conv-spatial-softmax (keypoint tokens)"""
+    num_keypoints: int = 32
+    """keypoint tokens of --encoder conv-spatial-softmax"""
+    encoder_channels: int = 32
+    """conv channels of --encoder conv-spatial-softmax"""
+    normalize_state: bool = False
+    """z-score the proprio state with the demos' mean and std (saved with the policy)"""
+    label_sigma: float = 0.0
+    """std in bins of Gaussian action targets (HL-Gauss; 0: one-hot cross-entropy)"""
+    action_decode: Literal["argmax", "local-mean"] = "argmax"
+    """greedy readout of the saved policy: argmax bin, or the probability-weighted mean of nearby bins"""
+    number_embedding: bool = False
+    """value-aware embeddings of the caption's number tokens (NumberEmbedding)"""
     max_length: int = 256
     """context budget of a prompt in tokens (over-long captions are cut, never the actions)"""
     checkpoint_every: int = 500
@@ -138,6 +172,8 @@ class TrainSFTConfig:
     """steps between logged metrics"""
     resume: bool = True
     """continue from the latest checkpoint of --out when there is one"""
+    overwrite: bool = False
+    """start over: move an existing run in --out aside to <out>.old-<timestamp> (nothing is deleted)"""
     logger: Literal["csv", "tensorboard", "wandb", "none"] = "csv"
     """TorchRL logger (written under <out>/logs; tensorboard / wandb need their extras, wandb runs offline)"""
     threads: int = 0
@@ -170,6 +206,16 @@ class TrainSFTConfig:
             raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['demos', 'none'].")
         if self.augment not in ("none", "shift"):
             raise ValueError(f"Unknown augment {self.augment!r}. Available: ['none', 'shift'].")
+        if self.encoder not in ("patch", "conv-spatial-softmax"):
+            raise ValueError(f"Unknown encoder {self.encoder!r}. Available: ['patch', 'conv-spatial-softmax'].")
+        if self.num_keypoints < 1 or self.encoder_channels < 1:
+            raise ValueError(
+                f"num_keypoints and encoder_channels must be >= 1, got {self.num_keypoints} and {self.encoder_channels}."
+            )
+        if not self.label_sigma >= 0:
+            raise ValueError(f"label_sigma must be >= 0 bins, got {self.label_sigma}.")
+        if self.action_decode not in ("argmax", "local-mean"):
+            raise ValueError(f"Unknown action_decode {self.action_decode!r}. Available: ['argmax', 'local-mean'].")
         if self.augment_pad < 0:
             raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}.")
         if self.action_high <= self.action_low:
@@ -199,11 +245,32 @@ def _demo_facts(demos: str) -> dict:
     }
 
 
-def _build_policy(config: TrainSFTConfig, facts: dict):
-    from talker_rl.modules import InContextVLA
+def _state_statistics(demos: str) -> dict:
+    """``{"state_mean", "state_std"}`` over every demo step (std floored at 1e-3: constant joints)."""
+    from talker_rl import schema
+    from talker_rl.data import load_demos
+    from talker_rl.data._sft import storage_column
 
+    states = storage_column(load_demos(demos), schema.STATE_KEY).float()
+    return {"state_mean": states.mean(0).tolist(), "state_std": states.std(0).clamp_min(1e-3).tolist()}
+
+
+def _build_policy(config: TrainSFTConfig, facts: dict):
+    from talker_rl.modules import InContextVLA, make_vision_encoder
+
+    vision = None
+    if config.encoder == "conv-spatial-softmax":
+        vision = make_vision_encoder(
+            config.encoder, config.hidden_size, channels=config.encoder_channels, num_keypoints=config.num_keypoints
+        )
+    use_state = config.use_state and facts["state_dim"] is not None
+    norm = _state_statistics(config.demos) if config.normalize_state and use_state else {}
     return InContextVLA(
         config.backbone or None,
+        vision_encoder=vision,
+        action_decode=config.action_decode,
+        number_embedding=config.number_embedding,
+        **norm,
         action_dim=facts["action_dim"],
         chunk_size=config.chunk_size,
         num_bins=config.num_bins,
@@ -230,19 +297,80 @@ def _lr(config: TrainSFTConfig, step: int) -> float:
 
 
 # -- checkpoints ------------------------------------------------------------------------------
+def _normalised(config: dict) -> dict:
+    """The arguments that must match to resume: ``_RESUMABLE`` and ``out`` left out, paths resolved."""
+    current = {k: v for k, v in config.items() if k not in _RESUMABLE and k != "out"}
+    for name in _PATH_ARGS:
+        value = current.get(name)
+        if value and (name == "demos" or Path(value).exists()):
+            current[name] = str(Path(value).resolve())
+    return current
+
+
+def _holds_run(out: Path) -> bool:
+    """Whether ``out`` holds results of a run: a checkpoint, the final policy or logged metrics."""
+    checkpoints = out / _CHECKPOINTS
+    has_checkpoint = checkpoints.is_dir() and any(p.name.startswith("step-") for p in checkpoints.iterdir())
+    logs = out / "logs"
+    return has_checkpoint or (out / _POLICY).exists() or (logs.is_dir() and any(p.is_file() for p in logs.rglob("*")))
+
+
 def _check_resumable(out: Path, config: TrainSFTConfig) -> None:
+    """Refuse resuming a run made with other arguments (only while ``out`` holds a checkpoint to resume).
+
+    Raises:
+        ValueError: naming the arguments that differ, or a corrupt ``train_config.json``.
+    """
     path = out / _CONFIG
-    current = {k: v for k, v in asdict(config).items() if k not in _RESUMABLE}
-    if path.exists():
-        previous = {k: v for k, v in json.loads(path.read_text()).items() if k not in _RESUMABLE}
-        changed = sorted(k for k in current if previous.get(k) != current[k])
-        if changed:
-            raise ValueError(
-                f"{out} holds a run with other arguments ({', '.join(f'{k}={previous.get(k)!r}' for k in changed)}); "
-                "resume with the same arguments, or use another --out (or --no-resume to start over)."
-            )
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(asdict(config), indent=1))
+    if not path.exists() or latest_checkpoint(out) is None:
+        return  # nothing to resume: a stored config of a failed start blocks nothing
+    try:
+        stored = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(
+            f"{path} is corrupt ({error}); pass --overwrite to move the run aside and start over."
+        ) from error
+    previous, current = _normalised(stored), _normalised(asdict(config))
+    changed = sorted(k for k in current if previous.get(k) != current[k])
+    if changed:
+        raise ValueError(
+            f"{out} holds a run with other arguments ({', '.join(f'{k}={stored.get(k)!r}' for k in changed)}); "
+            "resume with the same arguments, or use another --out (or --overwrite to move it aside and start over)."
+        )
+
+
+def _write_config(out: Path, config: TrainSFTConfig) -> None:
+    from talker_rl.scripts._safety import atomic_write_text
+
+    record = asdict(config)
+    record["demos"] = str(Path(config.demos).resolve())  # valid wherever the run folder goes
+    atomic_write_text(out / _CONFIG, json.dumps(record, indent=1))
+
+
+def _trim_csv_logs(out: Path, step: int) -> int:
+    """Drop the CSV metric rows logged after ``step`` (a run killed between a log and its next checkpoint).
+
+    Returns:
+        The number of rows dropped.
+    """
+    from talker_rl.scripts._safety import atomic_write_text
+
+    dropped = 0
+    for csv in (out / "logs").rglob("*.csv") if (out / "logs").is_dir() else ():
+        lines = csv.read_text().splitlines()
+        kept = []
+        for line in lines:
+            head = line.split(",", 1)[0]
+            try:
+                if int(float(head)) > step:
+                    continue
+            except ValueError:
+                pass  # a header or a foreign row: kept
+            kept.append(line)
+        if len(kept) != len(lines):
+            dropped += len(lines) - len(kept)
+            atomic_write_text(csv, "".join(f"{line}\n" for line in kept))
+    return dropped
 
 
 def _make_logger(kind: str, out: Path):
@@ -256,7 +384,7 @@ def _make_logger(kind: str, out: Path):
 
 
 # -- the run --------------------------------------------------------------------------------------
-def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
+def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int = 0) -> dict:
     """Train (or continue training) and save the policy under ``config.out``; return a summary.
 
     Returns:
@@ -267,14 +395,17 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
 
     Raises:
         FileNotFoundError: when ``demos`` is not a demo directory.
-        ValueError: when ``out`` holds a run with other arguments, the demos
-            have no captions under ``--evidence demos``, or a text scheme is
-            combined with ``--evidence none``.
+        ValueError: when ``out`` holds a run with other arguments (or a run
+            and ``--no-resume`` without ``--overwrite``), every checkpoint of
+            ``out`` is corrupt, the demos have no captions under ``--evidence
+            demos``, or a text scheme is combined with ``--evidence none``.
     """
     from tqdm.auto import tqdm
 
     from talker_rl.data import RandomShift, make_sft_buffer, read_annotation, teacher_forced_accuracy
     from talker_rl.evaluation import checkpoint_rotation, save_curves, save_policy, training_checkpoint
+    from talker_rl.evaluation._checkpoint import load_latest_intact, write_checkpoint_digest
+    from talker_rl.scripts._safety import move_aside
     from talker_rl.modules import PromptTransform
     from talker_rl.objectives import MaskedBCLoss
 
@@ -282,11 +413,16 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
     if config.threads:
         torch.set_num_threads(config.threads)
     out = Path(config.out)
-    if not config.resume and out.exists():
-        shutil.rmtree(out / _CHECKPOINTS, ignore_errors=True)
-        (out / _CONFIG).unlink(missing_ok=True)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: is a file, expected a folder.")
+    if not config.overwrite and not config.resume and _holds_run(out):
+        raise ValueError(
+            f"--out {out} holds a run (checkpoints, policy/ or logs) and --no-resume would discard it; pass "
+            f"--overwrite to move it aside to {out.name}.old-<timestamp> and start over, or another --out."
+        )
     facts = _demo_facts(config.demos)  # raises FileNotFoundError for a missing demo directory
-    _check_resumable(out, config)
+    if not config.overwrite:
+        _check_resumable(out, config)
 
     torch.manual_seed(config.seed)
     policy = _build_policy(config, facts)
@@ -317,22 +453,31 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
             "evaluation must reproduce); annotate them with `talker-rl data-engine --write-to` or "
             "talker_rl.data.annotate_demos."
         )
-    loss_fn = MaskedBCLoss(policy, scheme=config.scheme, text_coef=config.text_coef)
+    loss_fn = MaskedBCLoss(policy, scheme=config.scheme, text_coef=config.text_coef, label_sigma=config.label_sigma)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    # everything is validated: from here on the run really starts, and only now is anything written
+    moved = None
+    if config.overwrite and out.is_dir() and any(out.iterdir()):
+        moved = move_aside(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_config(out, config)
     start = 0
     saver = training_checkpoint(policy, optimizer, sampler, record)
     rotation = checkpoint_rotation(out, config.keep_checkpoints)
-    checkpoint = latest_checkpoint(out) if config.resume else None
-    if checkpoint is not None:
-        saver.load(checkpoint)
-        start = int(saver.manifest(checkpoint)["metadata"]["step"])
+    checkpoint = None
+    if config.resume:
+        checkpoint = load_latest_intact(saver, out)
+        if checkpoint is not None:
+            start = int(saver.manifest(checkpoint)["metadata"]["step"])
+    _trim_csv_logs(out, start)
     logger = _make_logger(config.logger, out)
     if logger is not None and start == 0:
         logger.log_hparams(asdict(config))
 
     metrics: dict[str, float] = {}
     policy.train()
-    bar = tqdm(range(start, config.steps), initial=start, total=config.steps, desc="train-sft", disable=not progress)
+    bar = tqdm(range(start, config.steps), initial=start, total=config.steps, desc="train-sft", disable=not progress,
+               position=progress_position)
     for step in bar:
         losses = loss_fn(dataset.sample())
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))
@@ -353,11 +498,16 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
             bar.set_postfix(loss=f"{float(total.detach()):.3f}", acc=f"{metrics['action_accuracy']:.2f}")
         if done % config.checkpoint_every == 0 or done == config.steps:
             checkpoint = rotation.save(saver, step=done, metadata={"step": done})
+            write_checkpoint_digest(checkpoint)
     bar.close()
     final = out / _POLICY
-    if final.exists():
+    staged = out / f".{_POLICY}.partial"
+    if staged.exists():
+        shutil.rmtree(staged)
+    save_policy(policy, staged, record)
+    if final.exists():  # the policy of this run's previous end (same weights up to the resumed steps)
         shutil.rmtree(final)
-    save_policy(policy, final, record)
+    staged.rename(final)
     evaluation = teacher_forced_accuracy(policy, loss_fn, dataset, batch_size=config.batch_size)
     curves = None
     if logger is not None:
@@ -376,6 +526,7 @@ def run(config: TrainSFTConfig, *, progress: bool = True) -> dict:
         "kind": kind,
         "curves": None if curves is None else str(curves),
         "seconds": time.perf_counter() - start_time,
+        "moved_aside": None if moved is None else str(moved),
     }
 
 

@@ -5,7 +5,7 @@ The tiny-model factories build random-weight transformers models from configs
 :mod:`talker_rl.tools` load offline.
 """
 from talker_rl.testing._mock_envs import TwoArmTabletopEnv
-from talker_rl.testing._point_env import PointTabletopEnv, PointTabletopExpert
+from talker_rl.testing._point_env import FaultyPointEnv, PointTabletopEnv, PointTabletopExpert
 from talker_rl.testing._tiny_models import (
     make_tiny_depth_anything,
     make_tiny_grounding_dino,
@@ -14,6 +14,7 @@ from talker_rl.testing._tiny_models import (
 )
 
 __all__ = [
+    "FaultyPointEnv",
     "PointTabletopEnv",
     "PointTabletopExpert",
     "TwoArmTabletopEnv",

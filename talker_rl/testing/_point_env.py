@@ -7,7 +7,7 @@ import torch
 from talker_rl.envs._base import MujocoTaskEnv
 from talker_rl.envs.experts._base import ScriptedExpert
 
-__all__ = ["PointTabletopEnv", "PointTabletopExpert"]
+__all__ = ["PointTabletopEnv", "PointTabletopExpert", "FaultyPointEnv"]
 
 _XML = """
 <mujoco model="point_tabletop">
@@ -99,3 +99,51 @@ class PointTabletopExpert(ScriptedExpert):
         error = self.env._sim_object_pos()[0] - self.env._sim_eef_pos()[0]
         move = np.clip(error / 0.05, -1.0, 1.0)
         return torch.as_tensor(np.append(move, 1.0), dtype=torch.float32)
+
+
+class FaultyPointEnv(PointTabletopEnv):
+    """The point env whose simulator fails at one step of one seed: fault injection for tests.
+
+    Played with seed ``fail_seed``, the ``fail_step``-th step (1-based) after
+    a reset raises a ``RuntimeError`` (``mode="raise"``) or returns NaN in the
+    proprio state (``mode="nan"``); every other seed and step behaves as
+    :class:`PointTabletopEnv`. Picklable (module-level), so it also runs in
+    ``ParallelEnv`` workers.
+
+    Keyword Args:
+        fail_seed (int): the seed whose episode fails.
+        fail_step (int): the failing step (>= 1).
+        mode (str): ``"raise"`` or ``"nan"``.
+        **kwargs: :class:`PointTabletopEnv` arguments.
+
+    Raises:
+        ValueError: for ``fail_step < 1`` or an unknown mode.
+    """
+
+    def __init__(self, *, fail_seed: int = 0, fail_step: int = 1, mode: str = "raise", **kwargs) -> None:
+        if fail_step < 1:
+            raise ValueError(f"fail_step must be >= 1, got {fail_step}.")
+        if mode not in ("raise", "nan"):
+            raise ValueError(f"Unknown mode {mode!r}. Available: ['raise', 'nan'].")
+        super().__init__(**kwargs)
+        self.fail_seed, self.fail_step, self.mode = int(fail_seed), int(fail_step), mode
+        self._seed_played: int | None = None
+        self._steps_since_reset = 0
+
+    def _set_seed(self, seed):
+        self._seed_played = None if seed is None else int(seed)
+        return super()._set_seed(seed)
+
+    def _reset(self, tensordict=None, **kwargs):
+        self._steps_since_reset = 0
+        return super()._reset(tensordict, **kwargs)
+
+    def _step(self, tensordict):
+        self._steps_since_reset += 1
+        failing = self._seed_played == self.fail_seed and self._steps_since_reset == self.fail_step
+        if failing and self.mode == "raise":
+            raise RuntimeError(f"injected simulator fault (seed {self.fail_seed}, step {self.fail_step})")
+        out = super()._step(tensordict)
+        if failing:
+            out.set(("observation", "state"), torch.full_like(out.get(("observation", "state")), float("nan")))
+        return out

@@ -32,6 +32,7 @@ __all__ = [
     "LOCATOR_PROMPT",
     "LocatorPrompt",
     "parse_locator_answer",
+    "GuardedBackend",
 ]
 
 _LAZY = {
@@ -46,6 +47,7 @@ _LAZY = {
     "LOCATOR_PROMPT": "talker_rl.tools._hf_vlm",
     "LocatorPrompt": "talker_rl.tools._hf_vlm",
     "parse_locator_answer": "talker_rl.tools._hf_vlm",
+    "GuardedBackend": "talker_rl.tools._guard",
 }
 
 

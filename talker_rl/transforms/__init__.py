@@ -11,6 +11,7 @@ the episode seed (:class:`EpisodeSeed`): see :mod:`talker_rl.transforms._base`.
 """
 from __future__ import annotations
 
+from talker_rl.transforms._adapter import MujocoGeometry
 from talker_rl.transforms._base import mix_seed
 from talker_rl.transforms._captions import CaptionRenderer
 from talker_rl.transforms._depth import DepthEstimation, DepthSampling, sample_patches
@@ -38,6 +39,7 @@ from talker_rl.transforms._seeding import EpisodeSeed
 __all__ = [
     "SparseTaskReward",
     "ChunkExecution",
+    "MujocoGeometry",
     # transforms
     "EpisodeSeed",
     "KeyframeGate",

@@ -52,6 +52,17 @@ Field = tuple[tuple[int, ...], torch.dtype, Any]
 
 
 # -- helpers shared by every transform of the package ----------------------------
+def _numpy(tensor: torch.Tensor) -> np.ndarray:
+    """``tensor.detach().cpu().numpy()``: a view for a plain CPU tensor (a copy otherwise)."""
+    if tensor.is_cpu and not tensor.requires_grad:
+        try:
+            return tensor.numpy()
+        except (RuntimeError, TypeError):  # conjugate / negative bit views, bfloat16
+            pass
+    tensor = tensor.detach().cpu().resolve_conj().resolve_neg()
+    return (tensor.float() if tensor.dtype is torch.bfloat16 else tensor).numpy()  # numpy has no bfloat16
+
+
 def _key_str(key: NestedKey) -> str:
     return repr(key if isinstance(key, str) else tuple(key))
 
@@ -110,13 +121,43 @@ def _flat_strings(value, batch_shape: torch.Size) -> list:
     if isinstance(value, str):
         return [value] * batch_shape.numel()
     if isinstance(value, (NonTensorData, NonTensorStack)):
-        value = value.tolist()
+        fast = _str_tolist(value)
+        value = value.tolist() if fast is None else fast
     if len(batch_shape) == 0:
         return [value]
     rows = value
     for _ in range(len(batch_shape) - 1):
         rows = [item for sub in rows for item in sub]
     return list(rows)
+
+
+def _str_tolist(value):
+    """``value.tolist()`` for the string entries this package writes (stacks of str
+    ``NonTensorData`` along dim 0), read from the entries' own dicts (``tolist`` walks
+    tensorclass accessors: it cost more than a detector call); None for anything else."""
+    if type(value) is NonTensorData:
+        if value._tensordict.batch_size:
+            return None
+        data = value._non_tensordict.get("data")
+        return data if isinstance(data, str) else None
+    if type(value) is not NonTensorStack or value.stack_dim != 0:
+        return None
+    out = []
+    for item in value.tensordicts:
+        row = _str_tolist(item)
+        if row is None:
+            return None
+        out.append(row)
+    return out
+
+
+def _nontensor_data(value):
+    """``value.data`` for a ``NonTensorData`` (read from its own dict), else ``value``."""
+    if type(value) is NonTensorData:
+        data = value._non_tensordict.get("data", _RESET_KEY)  # _RESET_KEY: a sentinel here
+        if data is not _RESET_KEY:
+            return data
+    return value.data if isinstance(value, NonTensorData) else value
 
 
 def _nest(rows: list, batch_shape: torch.Size) -> list:
@@ -168,7 +209,8 @@ def _reset_rows(tensordict: TensorDictBase | None, batch_shape: torch.Size) -> t
 
 def _check_batch(transform: Transform, tensordict: TensorDictBase | None, other: TensorDictBase) -> None:
     """A ValueError when the step's input and output TensorDicts disagree on the batch."""
-    if tensordict is not None and not tensordict.is_empty() and tensordict.batch_size != other.batch_size:
+    # batch sizes first: is_empty walks the keys, and this runs in every transform of every step
+    if tensordict is not None and tensordict.batch_size != other.batch_size and not tensordict.is_empty():
         raise ValueError(
             f"{type(transform).__name__}: the input tensordict has batch size "
             f"{tuple(tensordict.batch_size)} but the step's output has "
@@ -224,7 +266,7 @@ def _get_many(td: TensorDictBase | None, keys) -> list:
     nodes: dict = {}
     out = []
     for key in keys:
-        parent, leaf = _split_key(key)
+        parent, leaf = _split_key(tuple(key) if type(key) is list else key)
         if parent in nodes:
             node = nodes[parent]
         else:
@@ -250,7 +292,7 @@ def _set_many(td: TensorDictBase, items, *, validated: bool = False) -> TensorDi
     of a step without keyframe."""
     nodes: dict = {}
     for key, value in items:
-        parent, leaf = _split_key(key)
+        parent, leaf = _split_key(tuple(key) if type(key) is list else key)
         node = nodes.get(parent)
         if node is None:
             node = nodes[parent] = _node(td, parent)
@@ -272,12 +314,18 @@ def _same_layout(td: TensorDictBase | None, other: TensorDictBase) -> bool:
 
 
 def _rows(td: TensorDictBase, key: NestedKey, rows: torch.Tensor) -> torch.Tensor:
-    """The given flat rows of a tensor entry, ``[len(rows), *tail]``."""
+    """The given flat rows (distinct, sorted) of a tensor entry, ``[len(rows), *tail]``; a
+    view of the entry when they are all its rows: do not write into it."""
     value = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
     if value is None:
         value = td.get(key)  # TensorDict's own error for a missing key
     tail = value.shape[td.batch_dims :]
-    return value.reshape(-1, *tail)[rows.to(value.device)]
+    flat = value.reshape(-1, *tail)
+    if rows.numel() == flat.shape[0]:
+        # rows are distinct and sorted (keyframe rows): all of them is the entry itself, a view
+        # (the callers copy before writing), without an index copy
+        return flat
+    return flat[rows.to(value.device)]
 
 
 def _flat_tensor(td: TensorDictBase | None, key: NestedKey, shape: tuple[int, ...]):
@@ -317,7 +365,11 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
         if value is None:
             continue
         if isinstance(value, torch.Tensor):
-            array = value.reshape(n, *value.shape[len(batch_shape) :])[row].cpu().numpy()
+            if value.is_cpu and not value.requires_grad and value.dtype is not torch.bfloat16:
+                # the same view as reshape / index / .numpy() in torch, at numpy's cost
+                array = value.numpy().reshape(n, *value.shape[len(batch_shape) :])[row]
+            else:
+                array = value.reshape(n, *value.shape[len(batch_shape) :])[row].cpu().numpy()
             if name in ("depth", "segmentation") and array.ndim == 3 and array.shape[0] == 1:
                 array = array[0]
             context[name] = array
@@ -329,6 +381,9 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
 def _image_row(td: TensorDictBase, key: NestedKey, row: int, batch_shape) -> np.ndarray:
     image = td.get(key)
     n = batch_shape.numel()
+    if image.is_cpu and not image.requires_grad:
+        # numpy's reshape / index / transpose: the same strided view, at numpy's cost
+        return image.numpy().reshape(n, *image.shape[len(batch_shape) :])[row].transpose(1, 2, 0)
     return image.reshape(n, *image.shape[len(batch_shape) :])[row].permute(1, 2, 0).cpu().numpy()
 
 
@@ -577,9 +632,11 @@ class _KeyframeToolTransform(_EvidenceTransform):
 
     # -- pieces -----------------------------------------------------------------
     def _keyframes(self, td: TensorDictBase, n: int) -> torch.Tensor:
-        keyframe = td.get(self.keyframe_key, None)
+        keyframe = _get_many(td, (self.keyframe_key,))[0]
         if keyframe is None:
             return torch.ones(n, dtype=torch.bool)
+        if keyframe.is_cpu and not keyframe.requires_grad:
+            return torch.from_numpy(keyframe.numpy().reshape(n, -1).any(-1))  # numpy: cheaper on [n, 1]
         return keyframe.reshape(n, -1).any(-1).cpu()
 
     @staticmethod
@@ -609,13 +666,19 @@ class _KeyframeToolTransform(_EvidenceTransform):
         n = batch_shape.numel()
         device = td.device
         fields = self._fields(td)
-        rows = keyframes.nonzero().squeeze(-1)
+        keyframes_np = _numpy(keyframes)
+        n_kf = int(keyframes_np.sum())
+        every_row = n_kf == n  # the common keyframe step: nothing to merge, nothing carried
+        # (numpy on the flat [n] masks: a handful of rows, where each torch op costs more)
+        rows = torch.arange(n) if every_row else torch.from_numpy(np.flatnonzero(keyframes_np))
         tensors, strings, calls, seconds = self._run(td, rows)
-        carry = (~keyframes & ~fresh) if self.carry else torch.zeros(n, dtype=torch.bool)
-        n_kf = rows.numel()
-        every_row = n_kf == n  # the common keyframe step: nothing to merge
-        carry_any = bool(carry.any())
-        all_carry = carry_any and bool(carry.all())
+        if every_row:
+            carry = None
+            carry_any = all_carry = False
+        else:
+            carry = (~keyframes & ~fresh) if self.carry else torch.zeros(n, dtype=torch.bool)
+            carry_any = bool(carry.any())
+            all_carry = carry_any and bool(carry.all())
         previous_values = _get_many(prev, [*fields, *self._string_fields()]) if carry_any else None
         # tensors built here as [*B, *shape] on td's device (or carried from a TensorDict of
         # the same batch and device) need no validation; strings go through TensorDict.set
@@ -623,7 +686,9 @@ class _KeyframeToolTransform(_EvidenceTransform):
         string_items = []
         for i, (key, (shape, dtype, fill)) in enumerate(fields.items()):
             if every_row:
-                value = tensors[key].to(dtype)
+                value = tensors[key]
+                if value.dtype != dtype:
+                    value = value.to(dtype)
             else:
                 previous = previous_values[i] if previous_values is not None else None
                 if previous is not None and tuple(previous.shape[td.batch_dims :]) != tuple(shape):
@@ -664,31 +729,39 @@ class _KeyframeToolTransform(_EvidenceTransform):
             cols = slice(slots[0], slots[-1] + 1) if slots == list(range(slots[0], slots[-1] + 1)) else slots
             width = len(schema.TOOL_NAMES)
             # counters count the whole episode (carried evidence or not); each slot is owned
-            # by one transform: the others' slots are kept as found
+            # by one transform: the others' slots are kept as found. In numpy: [n, 3] sums,
+            # the same int64 / float32 arithmetic as torch's, without its per-op dispatch
             bases = _get_many(prev, self._counter_keys())
             currents = _get_many(td, self._counter_keys())
+            fresh_np = None
             for key, delta, dtype, base, current in zip(
-                self._counter_keys(), (calls, seconds), (torch.int64, torch.float32), bases, currents
+                self._counter_keys(), (calls, seconds), (np.int64, np.float32), bases, currents
             ):
-                base = None if base is None or tuple(base.shape[td.batch_dims :]) != (width,) else base.reshape(n, width).cpu().to(dtype)
-                if base is None:
-                    base = torch.zeros(n, width, dtype=dtype)
-                elif bool(fresh.any()):
-                    base = torch.where(fresh[:, None], torch.zeros_like(base), base)
+                if base is None or tuple(base.shape[td.batch_dims :]) != (width,):
+                    base = np.zeros((n, width), dtype=dtype)
+                else:
+                    base = _numpy(base).reshape(n, width).astype(dtype, copy=False)
+                    if fresh_np is None:
+                        fresh_np = _numpy(fresh)
+                    if fresh_np.any():
+                        base = np.where(fresh_np[:, None], np.zeros((), dtype=dtype), base)
                 if current is not None and tuple(current.shape[td.batch_dims :]) == (width,):
-                    value = current.reshape(n, width).cpu().to(dtype).clone()
+                    value = _numpy(current).reshape(n, width).astype(dtype, copy=True)
                     value[:, cols] = base[:, cols]
                 else:
-                    value = base.clone()
+                    value = base.copy()
                 if delta is not None and n_kf:
                     if every_row:
-                        value[:, cols] += delta.to(dtype)
+                        value[:, cols] += _numpy(delta).astype(dtype, copy=False)
                     else:
-                        value[rows[:, None], torch.tensor(slots)] += delta.to(dtype)
-                value = value.reshape(*batch_shape, width)
+                        value[_numpy(rows)[:, None], np.asarray(slots)] += _numpy(delta).astype(dtype, copy=False)
+                value = torch.from_numpy(value.reshape(*batch_shape, width))  # numpy's reshape: cheaper
                 items.append((key, value if device is None else value.to(device)))
-        _set_many(td, items, validated=prev is None or _same_layout(prev, td))
-        return _set_many(td, string_items)
+        layout = prev is None or _same_layout(prev, td)
+        _set_many(td, items, validated=layout)
+        # string entries built by _string_stack ([*B, ...], no device) or carried from prev:
+        # TensorDict.set stores them as they are when td has no device, so skip its validation
+        return _set_many(td, string_items, validated=layout and device is None)
 
     # -- torchrl hooks ----------------------------------------------------------
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -697,14 +770,15 @@ class _KeyframeToolTransform(_EvidenceTransform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         _check_batch(self, tensordict, next_tensordict)
-        flag = next_tensordict.get(self.keyframe_key, None)
-        if flag is not None and not bool(flag.any()):
+        flag = _get_many(next_tensordict, (self.keyframe_key,))[0]
+        if flag is not None and not bool(_numpy(flag).any() if isinstance(flag, torch.Tensor) else flag.any()):
             carried = self._carry_all(tensordict, next_tensordict)
             if carried is not None:
                 return carried
         n = next_tensordict.batch_size.numel()
         keyframes = self._keyframes(next_tensordict, n)
-        return self._update(next_tensordict, tensordict, keyframes, torch.zeros(n, dtype=torch.bool))
+        # numpy's zeros: torch.zeros costs more on a handful of rows
+        return self._update(next_tensordict, tensordict, keyframes, torch.from_numpy(np.zeros(n, dtype=bool)))
 
     def _carry_keys(self) -> list | None:
         """The outputs a step without keyframe copies from its input (None: not a plain copy)."""

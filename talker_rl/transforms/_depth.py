@@ -1,6 +1,7 @@
 """Relative depth: a depth map from a backend, and its samples at the evidence pixels."""
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -15,10 +16,13 @@ from talker_rl.transforms._base import (
     _check_image,
     _context_row,
     _DerivedEvidenceTransform,
+    _get_many,
     _image_row,
     _KeyframeToolTransform,
     _leaf_spec,
+    _numpy,
     _require,
+    _set_many,
     _set_spec,
     _spec_shape,
 )
@@ -144,11 +148,16 @@ class DepthEstimation(_KeyframeToolTransform):
                     f"map of shape {depth.shape} for an image of {image.shape[:2]}; it must "
                     f"return [H, W]."
                 )
-            finite = depth[np.isfinite(depth)]
-            if finite.size and (finite.min() < -1e-6 or finite.max() > 1 + 1e-6):
+            low, high = (depth.min(), depth.max()) if depth.size else (0.0, 0.0)
+            if np.isfinite(low) and np.isfinite(high):
+                finite = depth  # no NaN / inf (they would show in min or max): no masked copy
+            else:
+                finite = depth[np.isfinite(depth)]
+                low, high = (finite.min(), finite.max()) if finite.size else (0.0, 0.0)
+            if finite.size and (low < -1e-6 or high > 1 + 1e-6):
                 raise ValueError(
                     f"DepthEstimation: the backend {type(self.backend).__name__} returned "
-                    f"values in [{finite.min():.3g}, {finite.max():.3g}]; a relative depth "
+                    f"values in [{low:.3g}, {high:.3g}]; a relative depth "
                     f"map must lie in [0, 1] (1 = near)."
                 )
             maps.append(torch.from_numpy(np.clip(depth, 0.0, 1.0))[None])
@@ -205,6 +214,63 @@ def sample_patches(
     else:
         out = values.nanmedian(-1).values
     return out.reshape(*batch, -1).to(torch.float32)
+
+
+def _sample_patches_median_np(depth_map: np.ndarray, uv: np.ndarray, *, radius: int) -> np.ndarray:
+    """:func:`sample_patches` with ``statistic="median"`` in numpy, element for element
+    the same values (the lower median of the valid pixels is a selection: no arithmetic
+    to round differently). The env steps' keyframes run it on a few points, where
+    torch's per-op dispatch cost about ten times the work."""
+    batch = depth_map.shape[:-3]
+    height, width = depth_map.shape[-2:]
+    flat = depth_map.reshape(-1, height * width)
+    points = uv.reshape(flat.shape[0], -1, 2)
+    offsets = np.arange(-radius, radius + 1)
+    dv, du = np.meshgrid(offsets, offsets, indexing="ij")
+    finite = np.isfinite(points).all(-1)
+    centre = np.where(finite[..., None], points, np.zeros_like(points)).round().astype(np.int64)
+    u, v = centre[..., 0], centre[..., 1]
+    inside_centre = finite & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    cols = u[..., None] + du.reshape(-1)
+    rows = v[..., None] + dv.reshape(-1)
+    valid = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & inside_centre[..., None]
+    index = (rows.clip(0, height - 1) * width + cols.clip(0, width - 1)).reshape(flat.shape[0], -1)
+    values = np.take_along_axis(flat, index, 1).reshape(valid.shape)
+    values = np.where(valid, values, np.float32("nan")).astype(np.float32, copy=False)
+    count = (~np.isnan(values)).sum(-1)
+    ordered = np.sort(values, axis=-1)  # NaN last, as torch.nanmedian ignores them
+    lower = np.take_along_axis(ordered, (np.maximum(count, 1) - 1)[..., None] // 2, -1)[..., 0]
+    out = np.where(count > 0, lower, np.float32("nan"))
+    return out.reshape(*batch, -1).astype(np.float32, copy=False)
+
+
+def _sample_patches_median_py(depth_map: np.ndarray, uv: np.ndarray, *, radius: int) -> np.ndarray:
+    """:func:`_sample_patches_median_np` on Python floats, for a few points (a keyframe of
+    a single env): each patch is read as one small slice, its valid (non-NaN) pixels
+    sorted and the lower median picked, the same selection, value for value."""
+    batch = depth_map.shape[:-3]
+    height, width = depth_map.shape[-2:]
+    maps = depth_map.reshape(-1, height, width)
+    points = uv.reshape(maps.shape[0], -1, 2).tolist()
+    out = []
+    for image, row in zip(maps, points):
+        for u, v in row:
+            if not (math.isfinite(u) and math.isfinite(v)):
+                out.append(math.nan)
+                continue
+            # round half to even, as numpy's / torch's round
+            cu, cv = round(u), round(v)
+            if not (0 <= cu < width and 0 <= cv < height):
+                out.append(math.nan)
+                continue
+            patch = image[max(cv - radius, 0) : cv + radius + 1, max(cu - radius, 0) : cu + radius + 1]
+            values = sorted(x for x in patch.ravel().tolist() if x == x)  # x == x: not NaN
+            out.append(values[(len(values) - 1) // 2] if values else math.nan)
+    return np.array(out, dtype=np.float32).reshape(*batch, -1)
+
+
+# up to this many points, depth patches are sampled on Python floats
+_FEW_POINTS = 16
 
 
 class DepthSampling(_DerivedEvidenceTransform):
@@ -303,12 +369,27 @@ class DepthSampling(_DerivedEvidenceTransform):
         return observation_spec
 
     def _compute_all(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        depth_map = _require(self, next_tensordict, self.depth_map_key, "depth_map_key")
+        td = next_tensordict
+        depth_map = _require(self, td, self.depth_map_key, "depth_map_key")
+        # float32 medians in numpy (see _sample_patches_median_np: the same values)
+        depth = _numpy(depth_map) if self.statistic == "median" and depth_map.dtype is torch.float32 else None
+        device = td.device
+        items = []
         for uv_key, mask_key, out_key, arg in self._pairs:
-            uv = _require(self, next_tensordict, uv_key, arg)
+            uv = _require(self, td, uv_key, arg)
+            mask = _get_many(td, (mask_key,))[0]
+            if depth is not None and uv.dtype is torch.float32:
+                uv_np = _numpy(uv)
+                sample = _sample_patches_median_py if uv_np.size <= 2 * _FEW_POINTS else _sample_patches_median_np
+                values = sample(depth, uv_np, radius=self.radius)
+                if mask is not None:
+                    values = np.where(_numpy(mask).astype(bool), values, np.float32("nan"))
+                value = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))
+                # a fresh float32 [*B, N] (the inputs' batch dims) on td's device, as td.set stores it
+                items.append((out_key, value if device is None else value.to(device)))
+                continue
             values = sample_patches(depth_map, uv, radius=self.radius, statistic=self.statistic)
-            mask = next_tensordict.get(mask_key, None)
             if mask is not None:
                 values = torch.where(mask.bool(), values, torch.full_like(values, float("nan")))
-            next_tensordict.set(out_key, values)
-        return next_tensordict
+            td.set(out_key, values)
+        return _set_many(td, items, validated=True)

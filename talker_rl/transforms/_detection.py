@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -18,8 +19,10 @@ from talker_rl.transforms._base import (
     _check_image,
     _context_row,
     _flat_strings,
+    _get_many,
     _image_row,
     _KeyframeToolTransform,
+    _numpy,
     _require,
     _rows,
     _spec_shape,
@@ -37,6 +40,7 @@ from talker_rl.schema import (
 __all__ = ["ObjectDetection", "VLMLocator", "ToolCascade"]
 
 _NAN = float("nan")
+_NP_DTYPES = {torch.float32: np.float32, torch.int64: np.int64, torch.bool: np.bool_}
 
 
 def _context_keys(
@@ -115,13 +119,15 @@ class _ObjectTool(_KeyframeToolTransform):
         all_rows = _flat_strings(td.get(self.queries_key), td.batch_size)
         mask = td.get(self.mask_key, None)
         if mask is not None:
-            mask = mask.reshape(td.batch_size.numel(), -1).cpu()
+            # Python bools once (indexing the tensor per slot cost more than the detector)
+            mask = _numpy(mask).reshape(td.batch_size.numel(), -1).astype(bool).tolist()
         out = []
         for row in rows.tolist():
             queries = [str(q) for q in all_rows[row]][:width]
             queries += [""] * (width - len(queries))
             if mask is not None:
-                queries = [q if (i < mask.shape[1] and bool(mask[row, i])) else "" for i, q in enumerate(queries)]
+                slots = mask[row]
+                queries = [q if (i < len(slots) and slots[i]) else "" for i, q in enumerate(queries)]
             out.append(queries)
         return out
 
@@ -282,9 +288,13 @@ class ObjectDetection(_ObjectTool):
         k, m = self._num_slots(td), self.max_matches
         n = rows.numel()
         fields = self._out(k)
-        out = {key: torch.full((n, *shape), fill, dtype=dtype) for key, (shape, dtype, fill) in fields.items()}
-        calls = torch.zeros(n, 1, dtype=torch.int64)
-        seconds = torch.zeros(n, 1, dtype=torch.float32)
+        # filled in numpy (a few scalars per match: numpy item assignment is much cheaper than
+        # torch's; the same float32 / int64 / bool values), handed over as tensors at the end
+        out = {
+            key: np.full((n, *shape), fill, dtype=_NP_DTYPES[dtype]) for key, (shape, dtype, fill) in fields.items()
+        }
+        calls = np.zeros((n, 1), dtype=np.int64)
+        seconds = np.zeros((n, 1), dtype=np.float32)
         height, width = self._image(td).shape[-2:]
         for i, (row, queries) in enumerate(zip(rows.tolist(), self._queries(td, rows, k))):
             active = [j for j, q in enumerate(queries) if q]
@@ -310,14 +320,15 @@ class ObjectDetection(_ObjectTool):
                 kept.sort(key=lambda d: -float(d.score))
                 kept = kept[:m]
                 for r, det in enumerate(kept):
-                    out[self.matches_uv_key][i, j, r] = torch.tensor([float(det.uv[0]), float(det.uv[1])])
+                    out[self.matches_uv_key][i, j, r] = np.array([float(det.uv[0]), float(det.uv[1])], dtype=np.float32)
                     out[self.matches_score_key][i, j, r] = float(det.score)
                     out[self.matches_mask_key][i, j, r] = True
                 if kept:
                     out[self.uv_key][i, j] = out[self.matches_uv_key][i, j, 0]
                     out[self.score_key][i, j] = float(kept[0].score)
                     out[self.source_key][i, j] = schema.SOURCE_DETECTOR
-        return out, {}, calls, seconds
+        out = {key: torch.from_numpy(value) for key, value in out.items()}
+        return out, {}, torch.from_numpy(calls), torch.from_numpy(seconds)
 
 
 class VLMLocator(_ObjectTool):
@@ -493,10 +504,37 @@ class VLMLocator(_ObjectTool):
             return True
         return source == schema.SOURCE_NONE or score < self.threshold
 
+    def _unasked(self, td: TensorDictBase, rows: torch.Tensor, k: int, queries: list):
+        """The outputs when no slot of the rows needs the VLM (the cascade's common case
+        with a good detector): the detector's values themselves (views of its entries,
+        not written into), without the copies of :meth:`_current`; None when a slot needs
+        the VLM or an entry is missing or not as the detector writes it."""
+        defaults = self._out(k)
+        out = {}
+        for key, (shape, dtype, _) in defaults.items():
+            value = _get_many(td, (key,))[0]
+            if type(value) is not torch.Tensor or value.dtype is not dtype or not value.is_cpu:
+                return None
+            if tuple(value.shape[td.batch_dims :]) != shape:
+                return None
+            out[key] = _rows(td, key, rows)
+        sources, scores = out[self.source_key].tolist(), out[self.score_key].tolist()
+        for row_queries, row_sources, row_scores in zip(queries, sources, scores):
+            for q, source, score in zip(row_queries, row_sources, row_scores):
+                if q and self._needs(int(source), float(score)):
+                    return None
+        n = rows.numel()
+        strings = {key: [[""] * k for _ in range(n)] for key in (self.descriptions_key, self.raw_text_key)}
+        return out, strings, torch.zeros(n, 1, dtype=torch.int64), torch.zeros(n, 1, dtype=torch.float32)
+
     def _compute(self, td: TensorDictBase, rows: torch.Tensor):
         batch_shape = td.batch_size
         k = self._num_slots(td)
         height, width = (int(s) for s in self._image(td).shape[-2:])
+        all_queries = self._queries(td, rows, k)
+        unasked = self._unasked(td, rows, k, all_queries)
+        if unasked is not None:
+            return unasked
         out = self._current(td, rows, k)
         n = rows.numel()
         seeds = None  # drawn only when a slot needs the VLM (the cascade rarely does)
@@ -504,10 +542,13 @@ class VLMLocator(_ObjectTool):
         texts = [[""] * k for _ in range(n)]
         calls = torch.zeros(n, 1, dtype=torch.int64)
         seconds = torch.zeros(n, 1, dtype=torch.float32)
-        for i, (row, queries) in enumerate(zip(rows.tolist(), self._queries(td, rows, k))):
+        # the detector's values as Python numbers once (row i is only rewritten after its
+        # asked slots are chosen)
+        current_source, current_score = out[self.source_key].tolist(), out[self.score_key].tolist()
+        for i, (row, queries) in enumerate(zip(rows.tolist(), all_queries)):
             asked = [
                 j for j, q in enumerate(queries)
-                if q and self._needs(int(out[self.source_key][i, j]), float(out[self.score_key][i, j]))
+                if q and self._needs(int(current_source[i][j]), float(current_score[i][j]))
             ]
             if not asked:
                 continue

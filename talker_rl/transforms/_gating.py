@@ -12,6 +12,7 @@ from torchrl.data import Composite
 from talker_rl import schema
 from talker_rl.transforms._base import (
     _check_batch,
+    _numpy,
     _EvidenceTransform,
     _get_many,
     _leaf_spec,
@@ -28,6 +29,32 @@ __all__ = ["KeyframeGate", "GATING_SCHEDULES"]
 #: the first decision only; + gripper open/close changes; + every ``period``
 #: decisions; every decision.
 GATING_SCHEDULES: tuple[str, ...] = ("initial", "gripper_change", "periodic", "every_decision")
+
+
+# batches up to this many rows step on Python numbers (see KeyframeGate._step_small)
+_SMALL_BATCH = 8
+_STATE_DTYPES = (torch.int64, torch.int64, torch.int64, torch.bool)
+
+
+def _flat(rows, n: int) -> list:
+    """The ``n`` leaves of a nested ``tolist()`` of ``[*B, 1]`` values, in row order."""
+    while n and isinstance(rows[0], list):
+        rows = [x for row in rows for x in row]
+    return rows
+
+
+def _small_rows(value, batch_size: torch.Size) -> list | None:
+    """A ``[*B, A]`` CPU tensor as ``n`` lists of ``A`` Python numbers (None: not one)."""
+    if type(value) is not torch.Tensor or not value.is_cpu or value.shape[: len(batch_size)] != batch_size:
+        return None
+    if value.dtype not in (torch.bool, torch.float32, torch.float64, torch.int64, torch.int32, torch.uint8):
+        return None
+    if value.numel() == 0 or value.dim() != len(batch_size) + 1:
+        return None
+    rows = value.tolist()
+    for _ in range(len(batch_size) - 1):
+        rows = [r for row in rows for r in row]
+    return rows if len(batch_size) else [rows]
 
 
 class KeyframeGate(_EvidenceTransform):
@@ -193,7 +220,7 @@ class KeyframeGate(_EvidenceTransform):
             value = td.get(self.gripper_open_key, None)
             if not isinstance(value, torch.Tensor) or value.shape[: td.batch_dims] != td.batch_size:
                 return None
-        return value.reshape(td.batch_size.numel(), -1).cpu().numpy().astype(bool)
+        return _numpy(value).reshape(td.batch_size.numel(), -1).astype(bool)
 
     def _request(self, td: TensorDictBase | None) -> np.ndarray | None:
         if self.request_key is None or td is None:
@@ -206,13 +233,15 @@ class KeyframeGate(_EvidenceTransform):
     def _previous_state(self, td: TensorDictBase | None, n: int):
         """The flat state ``(steps, decisions, chunk, pending)`` and which rows have it."""
         values = _get_many(td, self._state_keys)
+        if td is not None:
+            batch_dims, batch_size = td.batch_dims, td.batch_size
         if td is None or any(
-            not isinstance(v, torch.Tensor) or v.shape[: td.batch_dims] != td.batch_size or v.numel() != n
+            not isinstance(v, torch.Tensor) or v.shape[:batch_dims] != batch_size or v.numel() != n
             for v in values
         ):
             zeros = np.zeros(n, dtype=np.int64)
             return (zeros, zeros, zeros, zeros.astype(bool)), np.zeros(n, dtype=bool)
-        steps, decisions, chunk, pending = (v.reshape(n).cpu().numpy() for v in values)
+        steps, decisions, chunk, pending = (_numpy(v).reshape(n) for v in values)
         state = (
             steps.astype(np.int64, copy=False),
             decisions.astype(np.int64, copy=False),
@@ -250,7 +279,7 @@ class KeyframeGate(_EvidenceTransform):
         keys = (self.keyframe_key, self.decision_key, *self._state_keys)
         items = []
         for key, value in zip(keys, (keyframe, decision, *state)):
-            value = torch.from_numpy(np.ascontiguousarray(value)).reshape(shape)
+            value = torch.from_numpy(np.ascontiguousarray(value).reshape(shape))  # numpy's reshape: cheaper
             items.append((key, value if device is None else value.to(device)))
         # fresh [*B, 1] tensors on td's device: nothing for TensorDict.set to validate
         return _set_many(td, items, validated=True)
@@ -276,11 +305,96 @@ class KeyframeGate(_EvidenceTransform):
         if tensordict.batch_size != next_tensordict.batch_size:
             _check_batch(self, tensordict, next_tensordict)
         n = next_tensordict.batch_size.numel()
+        if n <= _SMALL_BATCH:
+            out = self._step_small(tensordict, next_tensordict, n)
+            if out is not None:
+                return out
         state, has_prev = self._previous_state(tensordict, n)
         gripper = self._gripper(next_tensordict, required=True)
         prev_gripper = self._gripper(tensordict, required=False)
         keyframe, decision, state = self._decide(state, has_prev, gripper, prev_gripper, self._request(tensordict))
         return self._write(next_tensordict, keyframe, decision, state)
+
+    def _step_small(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase, n: int):
+        """:meth:`_step` for a few rows on Python ints and bools (the same rule as
+        :meth:`_decide`, value for value): on a fast env the gate runs on every step,
+        and numpy's per-call cost on 1-element arrays dominated it. None (use the
+        numpy path) unless the state, the gripper states and the request are plain
+        CPU tensors of the dtypes and shapes the gate writes and the env declares."""
+        device = next_tensordict.device
+        if device is not None and device.type != "cpu":
+            return None
+        batch_size = next_tensordict.batch_size
+        state = _get_many(tensordict, self._state_keys)
+        has_prev = True
+        for value, dtype in zip(state, _STATE_DTYPES):
+            if value is None:
+                has_prev = False
+            elif not (
+                type(value) is torch.Tensor and value.dtype is dtype and value.is_cpu
+                and value.dim() == len(batch_size) + 1 and value.shape[: len(batch_size)] == batch_size
+                and value.numel() == n
+            ):
+                return None
+        gripper = prev_gripper = None
+        if self.on_gripper_change:
+            gripper = _small_rows(_require(self, next_tensordict, self.gripper_open_key, "gripper_open_key"), batch_size)
+            if gripper is None:
+                return None
+            value = _get_many(tensordict, (self.gripper_open_key,))[0]
+            if value is not None:
+                if not isinstance(value, torch.Tensor) or value.shape[: tensordict.batch_dims] != tensordict.batch_size:
+                    value = None  # the numpy path ignores it too
+                else:
+                    prev_gripper = _small_rows(value, tensordict.batch_size)
+                    if prev_gripper is None:
+                        return None
+            if prev_gripper is not None and len(prev_gripper[0]) != len(gripper[0]):
+                prev_gripper = None  # another shape: no change seen (as in _decide)
+        request = None
+        if self.request_key is not None:
+            value = tensordict.get(self.request_key, None)
+            if value is not None:
+                request = _small_rows(value, tensordict.batch_size)
+                if request is None:
+                    return None
+        if any(v is None for v in state):
+            has_prev = False
+        steps, decisions, chunk, pending = (
+            ([0] * n, [0] * n, [0] * n, [False] * n) if not has_prev else (_flat(v.tolist(), n) for v in state)
+        )
+        period, every, initial = self.period, self.decision_every, self.initial
+        out_kf, out_dec, out_steps, out_decisions, out_chunk, out_pending = [], [], [], [], [], []
+        for i in range(n):
+            if not has_prev:  # an episode starts (``start`` in _decide)
+                c, d, kf = 0, 0, initial
+                dec = True
+                trigger = False
+                s = 0
+            else:
+                c = (chunk[i] + 1) % every
+                dec = c == 0
+                trigger = bool(pending[i])
+                if gripper is not None and prev_gripper is not None:
+                    trigger = trigger or any(bool(a) != bool(b) for a, b in zip(gripper[i], prev_gripper[i]))
+                if request is not None:
+                    trigger = trigger or any(bool(r) for r in request[i])
+                d = decisions[i] + dec
+                kf = dec and (trigger or (period is not None and d >= period))
+                s = 0 if kf else steps[i] + 1
+            out_kf.append(bool(kf))
+            out_dec.append(dec)
+            out_pending.append(trigger and not kf)
+            out_steps.append(s)
+            out_decisions.append(0 if kf else d)
+            out_chunk.append(c)
+        shape = (*batch_size, 1)
+        ints = np.array((out_steps, out_decisions, out_chunk), dtype=np.int64).reshape(3, *shape)
+        flags = np.array((out_kf, out_dec, out_pending), dtype=bool).reshape(3, *shape)
+        keys = (self.keyframe_key, self.decision_key, *self._state_keys)
+        # fresh [*B, 1] CPU tensors (rows of two new arrays): nothing for TensorDict.set to validate
+        values = (flags[0], flags[1], ints[0], ints[1], ints[2], flags[2])
+        return _set_many(next_tensordict, zip(keys, map(torch.from_numpy, values)), validated=True)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self.forward(next_tensordict)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -11,6 +12,7 @@ from torchrl.data import Composite
 from talker_rl import schema
 from talker_rl.transforms._base import (
     _KeyframeToolTransform,
+    _numpy,
     _require,
     _rows,
     _spec_shape,
@@ -32,7 +34,11 @@ def project_to_pixels(
     """Project world points to pixels, vectorised over any batch dims.
 
     ``uv = (K @ (E @ [p, 1])[:3])[:2] / z`` in float64, with ``u`` the column
-    and ``v`` the row of the upright image (pixel centres at integers).
+    and ``v`` the row of the upright image (pixel centres at integers). Float
+    CPU tensors are projected in numpy (the same operations; the matmul kernels
+    may differ in the last float64 bit, at most one float32 ulp of ``uv``), with
+    the singularity check of ``K`` skipped while ``K`` equals the last one found
+    regular.
 
     Args:
         points: world points ``[*B, N, 3]``.
@@ -61,14 +67,10 @@ def project_to_pixels(
         >>> print(uv.tolist(), visible.tolist())
         [[31.5, 31.5], [41.5, 31.5], [nan, nan]] [True, True, False]
     """
+    if all(_plain_cpu(t) for t in (points, intrinsics, extrinsics)):
+        return _project_np(points, intrinsics, extrinsics, height=height, width=width)
     intrinsics = intrinsics.to(torch.float64)
-    det = torch.linalg.det(intrinsics)
-    if not bool((det.abs() > 1e-12).all()):
-        bad = intrinsics.reshape(-1, 3, 3)[(det.reshape(-1).abs() <= 1e-12)][0]
-        raise ValueError(
-            f"GripperProjection: the camera intrinsics K are singular (det = 0): "
-            f"{bad.tolist()}. K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0."
-        )
+    _check_intrinsics(intrinsics)
     extrinsics = extrinsics.to(torch.float64)
     points = points.to(torch.float64)
     rotation = extrinsics[..., :3, :3]
@@ -91,6 +93,52 @@ def project_to_pixels(
     return uv.to(torch.float32), visible
 
 
+def _plain_cpu(tensor) -> bool:
+    return type(tensor) is torch.Tensor and tensor.is_cpu and not tensor.requires_grad and tensor.dtype in _NP_FLOATS
+
+
+_NP_FLOATS = (torch.float32, torch.float64)
+# the intrinsics last found regular (float64 bytes): an env's camera rarely changes, and the
+# determinant check cost more than the projection
+_REGULAR_K: list = [None]
+
+
+def _check_intrinsics(intrinsics: torch.Tensor) -> None:
+    """A ValueError when a float64 ``K`` ``[*B, 3, 3]`` is singular (``|det| <= 1e-12``)."""
+    det = torch.linalg.det(intrinsics)
+    if not bool((det.abs() > 1e-12).all()):
+        bad = intrinsics.reshape(-1, 3, 3)[(det.reshape(-1).abs() <= 1e-12)][0]
+        raise ValueError(
+            f"GripperProjection: the camera intrinsics K are singular (det = 0): "
+            f"{bad.tolist()}. K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0."
+        )
+
+
+def _project_np(points, intrinsics, extrinsics, *, height: int, width: int):
+    """:func:`project_to_pixels` for CPU tensors, in numpy: the same float64 operations in
+    the same order (torch's per-op dispatch cost about ten times the work on a few points).
+    numpy's and torch's matmul kernels may round the float64 products differently in the
+    last bit, which the float32 ``uv`` hides in all but rare cases (then one ulp)."""
+    K = _numpy(intrinsics).astype(np.float64)
+    key = K.tobytes()
+    if _REGULAR_K[0] != key:
+        _check_intrinsics(torch.from_numpy(K))
+        _REGULAR_K[0] = key
+    E = _numpy(extrinsics).astype(np.float64, copy=False)
+    p = _numpy(points).astype(np.float64, copy=False)
+    with np.errstate(all="ignore"):  # torch is silent on inf / NaN points: so is this
+        camera = p @ np.swapaxes(E[..., :3, :3], -1, -2) + E[..., None, :3, 3]
+        z = camera[..., 2]
+        pixels = camera @ np.swapaxes(K, -1, -2)
+        in_front = z > _MIN_DEPTH
+        uv = pixels[..., :2] / np.where(in_front, z, 1.0)[..., None]
+        u, v = uv[..., 0], uv[..., 1]
+        visible = in_front & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+        visible &= np.isfinite(uv).all(-1)
+        uv = np.where(visible[..., None], uv, np.nan).astype(np.float32)
+    return torch.from_numpy(uv), torch.from_numpy(visible)
+
+
 class GripperProjection(_KeyframeToolTransform):
     """Projects the end-effector world positions into the evidence image.
 
@@ -104,7 +152,8 @@ class GripperProjection(_KeyframeToolTransform):
     The projection is sub-pixel and vectorised over the batch and the arms (see
     :func:`project_to_pixels`). Where an arm is behind the camera or outside the
     image, ``visible`` is False and ``uv`` is NaN. The image size comes from
-    the image entry (``image_key``) or, without one, from ``image_size``.
+    ``image_size`` when given (the image is then not looked up), else from
+    the image entry (``image_key``).
 
     Like every tool transform it runs on keyframes only (``keyframe_key``,
     written by :class:`KeyframeGate`; every step without a gate) and, on the
@@ -116,8 +165,8 @@ class GripperProjection(_KeyframeToolTransform):
             Defaults from :mod:`talker_rl.schema`.
         image_key (NestedKey): the image whose size bounds visibility. Default
             ``schema.IMAGE_KEY``.
-        image_size (int | tuple[int, int] | None): ``(height, width)`` used
-            when the data has no image. Default None.
+        image_size (int | tuple[int, int] | None): ``(height, width)``; when
+            given, ``image_key`` is not read. Default None (the image's size).
         uv_key, visible_key (NestedKey): outputs. Defaults
             ``schema.GRIPPER_UV_KEY``, ``schema.GRIPPER_VISIBLE_KEY``.
         keyframe_key (NestedKey): keyframe flag to obey. Default ``schema.KEYFRAME_KEY``.
@@ -173,6 +222,9 @@ class GripperProjection(_KeyframeToolTransform):
         self.visible_key = visible_key
 
     def _size(self, td: TensorDictBase) -> tuple[int, int]:
+        if self.image_size is not None:
+            # the size is given: no lookup (a plain-tensor "observation" cannot hold the image key)
+            return self.image_size
         image = td.get(self.image_key, None)
         if image is not None:
             return int(image.shape[-2]), int(image.shape[-1])

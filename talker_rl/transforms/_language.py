@@ -14,6 +14,7 @@ from talker_rl.tools._instructions import parse_instruction
 from talker_rl.transforms._base import (
     _flat_strings,
     _get_many,
+    _nontensor_data,
     _same_layout,
     _set_many,
     _leaf_spec,
@@ -134,8 +135,8 @@ class InstructionParser(Transform):
         # the instruction rarely changes within an episode: then the previous step's
         # queries and mask are the answer (a pure function of the instruction)
         before, now = (
-            value.data if isinstance(value, NonTensorData) else value
-            for value in (tensordict.get(self.instruction_key, None), next_tensordict.get(self.instruction_key, None))
+            _nontensor_data(value)
+            for value in _get_many(tensordict, (self.instruction_key,)) + _get_many(next_tensordict, (self.instruction_key,))
         )
         if isinstance(before, str) and isinstance(now, str) and before == now:
             queries, mask = _get_many(tensordict, (self.queries_key, self.mask_key))

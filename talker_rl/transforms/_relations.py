@@ -1,6 +1,7 @@
 """Spatial relations between the gripper(s) and the objects, and among the objects."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -9,8 +10,11 @@ from torchrl.data import Composite
 from talker_rl import schema
 from talker_rl.transforms._base import (
     _DerivedEvidenceTransform,
+    _get_many,
     _leaf_spec,
+    _numpy,
     _require,
+    _set_many,
     _set_spec,
     _spec_shape,
 )
@@ -69,6 +73,19 @@ def relation_codes(
         ],
         dim=-1,
     )
+
+
+def _relation_codes_np(offset: np.ndarray, depth_diff: np.ndarray, *, pixel_dead_zone: float, depth_dead_zone: float):
+    """:func:`relation_codes` in numpy: both pixel channels in one pass (the dead zone
+    compared in float32, as torch does; the two sides of the zone are disjoint, so the
+    sum of the masked codes is the code)."""
+    pixel, depth = np.float32(pixel_dead_zone), np.float32(depth_dead_zone)
+    # channels 0, 1: LEFT / ABOVE below -zone, RIGHT / BELOW above +zone (the same codes)
+    uv = np.where(offset < -pixel, RELATION_LEFT, RELATION_NEITHER) + np.where(offset > pixel, RELATION_RIGHT, RELATION_NEITHER)
+    z = np.where(depth_diff < -depth, RELATION_FARTHER, RELATION_NEITHER) + np.where(depth_diff > depth, RELATION_NEARER, RELATION_NEITHER)
+    code = np.concatenate([uv, z[..., None]], axis=-1).astype(np.int64, copy=False)
+    code[np.isnan(np.concatenate([offset, depth_diff[..., None]], axis=-1))] = RELATION_UNKNOWN
+    return code
 
 
 class SpatialRelations(_DerivedEvidenceTransform):
@@ -191,6 +208,8 @@ class SpatialRelations(_DerivedEvidenceTransform):
         return _require(self, td, key, arg).float()
 
     def _compute_all(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if torch.get_default_dtype() is torch.float32:
+            return self._compute_all_np(next_tensordict)
         td = next_tensordict
         g_uv = _require(self, td, self.gripper_uv_key, "gripper_uv_key").float()
         o_uv = _require(self, td, self.objects_uv_key, "objects_uv_key").float().clone()
@@ -224,3 +243,42 @@ class SpatialRelations(_DerivedEvidenceTransform):
         for key, value in zip(self._outputs, values):
             td.set(key, value)
         return td
+
+    def _compute_all_np(self, td: TensorDictBase) -> TensorDictBase:
+        """:meth:`_compute_all` in numpy: the same float32 differences and codes, element
+        for element, without torch's per-op dispatch (which dominated these [*B, K, K] sizes)."""
+        nan = np.float32("nan")
+        g_uv = _numpy(_require(self, td, self.gripper_uv_key, "gripper_uv_key")).astype(np.float32)
+        o_uv = _numpy(_require(self, td, self.objects_uv_key, "objects_uv_key")).astype(np.float32)
+
+        def depth(key, arg, like):
+            if key is None:
+                return np.full(like.shape[:-1], nan, dtype=np.float32)
+            return _numpy(_require(self, td, key, arg)).astype(np.float32)
+
+        g_depth = depth(self.gripper_depth_key, "gripper_depth_key", g_uv)
+        o_depth = depth(self.objects_depth_key, "objects_depth_key", o_uv)
+        mask = _get_many(td, (self.objects_mask_key,))[0]
+        if mask is not None:
+            mask = _numpy(mask).astype(bool)
+            o_uv = np.where(mask[..., None], o_uv, nan)
+            o_depth = np.where(mask, o_depth, nan)
+        g_offset = o_uv[..., None, :, :] - g_uv[..., :, None, :]  # [*B, A, K, 2]
+        g_diff = o_depth[..., None, :] - g_depth[..., :, None]  # [*B, A, K]
+        o_offset = o_uv[..., :, None, :] - o_uv[..., None, :, :]  # [*B, K, K, 2]
+        o_diff = o_depth[..., :, None] - o_depth[..., None, :]  # [*B, K, K]
+        eye = np.eye(o_uv.shape[-2], dtype=bool)
+        o_offset = np.where(eye[..., None], nan, o_offset)
+        o_diff = np.where(eye, nan, o_diff)
+        zones = {"pixel_dead_zone": self.pixel_dead_zone, "depth_dead_zone": self.depth_dead_zone}
+        values = [
+            g_offset, g_diff, _relation_codes_np(g_offset, g_diff, **zones),
+            o_offset, o_diff, _relation_codes_np(o_offset, o_diff, **zones),
+        ]
+        device = td.device
+        items = []
+        for key, value in zip(self._outputs, values):
+            value = torch.from_numpy(np.ascontiguousarray(value))
+            # fresh [*B, ...] tensors (the inputs' batch dims) on td's device, as td.set stores them
+            items.append((key, value if device is None else value.to(device)))
+        return _set_many(td, items, validated=True)

@@ -10,7 +10,8 @@ with, on top of it,
 * a yellow border on keyframes (``KEYFRAME_KEY``: the tools ran this step),
 
 and below the image a text panel: step counter, ``KEYFRAME``, the caption the
-policy read (or generated) wrapped over a few lines, a legend of the objects
+policy read (or generated) wrapped over as many lines as it needs (never cut;
+:func:`overlay_rollout` gives every frame the panel of its longest caption), a legend of the objects
 that were not located, and on the last frame ``SUCCESS`` or ``FAILURE``.
 
 Marker pixels follow the key contract (u = column, v = row of the upright
@@ -21,7 +22,6 @@ upscaling by ``scale`` a pixel centre ``u`` lies at ``(u + 0.5) * scale - 0.5``
 from __future__ import annotations
 
 import math
-import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -37,6 +37,7 @@ __all__ = [
     "SOURCE_COLOURS",
     "KEYFRAME_COLOUR",
     "marker_position",
+    "wrap_caption",
     "overlay_frame",
     "overlay_rollout",
     "write_overlay_video",
@@ -56,6 +57,9 @@ KEYFRAME_COLOUR: tuple[int, int, int] = (255, 255, 0)
 _SUCCESS_COLOUR = (0, 200, 0)
 _FAILURE_COLOUR = (230, 40, 40)
 _TEXT_COLOUR = (255, 255, 255)
+# the text panel: opencv Hershey font, line height and left margin in pixels
+_FONT, _FONT_SCALE, _LINE_H, _MARGIN = 0, 0.35, 12, 3  # 0 = cv2.FONT_HERSHEY_SIMPLEX
+_MIN_CAPTION_LINES = 4
 
 
 def marker_position(uv, scale: int) -> tuple[int, int]:
@@ -116,7 +120,7 @@ def overlay_frame(
     step: int | None = None,
     outcome: bool | None = None,
     scale: int = 3,
-    caption_lines: int = 4,
+    caption_lines: int | None = None,
 ) -> np.ndarray:
     """One frame with the evidence of ``evidence`` drawn on it.
 
@@ -134,7 +138,10 @@ def overlay_frame(
         outcome (bool, optional): ``True``/``False`` prints SUCCESS/FAILURE
             (the last frame of a rollout); None prints nothing.
         scale (int): integer nearest-neighbour upscaling of the image. Default 3.
-        caption_lines (int): text lines reserved for the caption. Default 4.
+        caption_lines (int, optional): text lines reserved for the caption
+            (the panel height depends on it). Default: as many as the wrapped
+            caption needs, at least 4. A caption longer than an explicit
+            ``caption_lines`` ends with " ..." on its last line.
 
     Returns:
         uint8 ``[H * scale + panel, W * scale, 3]`` RGB.
@@ -206,22 +213,61 @@ def overlay_frame(
         cv2.rectangle(canvas_img, (0, 0), (width * scale - 1, height * scale - 1), KEYFRAME_COLOUR, thickness=2)
 
     # -- the text panel ---------------------------------------------------------------
-    font, font_scale, line_h = cv2.FONT_HERSHEY_SIMPLEX, 0.35, 12
-    chars = max(10, int(width * scale / 6.5))
     header = [f"t={step}" if step is not None else ""]
     if keyframe:
         header.append("KEYFRAME")
-    wrapped = textwrap.wrap(caption, chars)[: max(int(caption_lines), 0)] if caption else ["(no caption)"]
+    wrapped = wrap_caption(caption, width * scale) if caption else ["(no caption)"]
+    reserved = max(len(wrapped), _MIN_CAPTION_LINES) if caption_lines is None else max(int(caption_lines), 1)
+    if len(wrapped) > reserved:  # only when the caller asked for fewer lines: say that text is missing
+        wrapped = wrapped[: reserved - 1] + [wrapped[reserved - 1].rstrip(".") + " ..."]
     lines = [("  ".join(h for h in header if h), _TEXT_COLOUR), *[(w, _TEXT_COLOUR) for w in wrapped]]
     lines += [(entry, SOURCE_COLOURS[schema.SOURCE_NONE]) for entry in legend]
     if outcome is not None:
         lines.append(("SUCCESS" if outcome else "FAILURE", _SUCCESS_COLOUR if outcome else _FAILURE_COLOUR))
-    # fixed panel height so that every frame of a video has one size
-    rows = 2 + max(int(caption_lines), 1) + 2
-    panel = np.zeros((rows * line_h + 4, width * scale, 3), dtype=np.uint8)
+    # fixed panel height for a given caption_lines, so that every frame of a video has one size
+    rows = 2 + reserved + 2
+    panel = np.zeros((rows * _LINE_H + 4, width * scale, 3), dtype=np.uint8)
     for index, (text, colour) in enumerate(lines[:rows]):
-        cv2.putText(panel, text, (3, (index + 1) * line_h), font, font_scale, colour, 1, cv2.LINE_AA)
+        cv2.putText(panel, text, (_MARGIN, (index + 1) * _LINE_H), _FONT, _FONT_SCALE, colour, 1, cv2.LINE_AA)
     return np.concatenate([canvas_img, panel], axis=0)
+
+
+def wrap_caption(text: str, width_px: int) -> list[str]:
+    """``text`` wrapped on word boundaries into lines that fit ``width_px`` pixels of the panel font.
+
+    Words wider than a line are split; nothing is dropped.
+
+    Examples:
+        >>> lines = wrap_caption("<spatial>The mug is 42 px to the right of the gripper.</spatial>", 120)
+        >>> " ".join(lines) == "<spatial>The mug is 42 px to the right of the gripper.</spatial>"
+        True
+        >>> len(lines) > 1
+        True
+    """
+    import cv2
+
+    room = max(int(width_px) - 2 * _MARGIN, 1)
+
+    def fits(line: str) -> bool:
+        return cv2.getTextSize(line, _FONT, _FONT_SCALE, 1)[0][0] <= room
+
+    lines: list[str] = []
+    current = ""
+    for word in str(text).split():
+        candidate = f"{current} {word}" if current else word
+        if fits(candidate):
+            current = candidate
+            continue
+        if current:
+            lines.append(current)
+        while not fits(word) and len(word) > 1:  # a word wider than a line: split it
+            cut = max(k for k in range(1, len(word) + 1) if k == 1 or fits(word[:k]))
+            lines.append(word[:cut])
+            word = word[cut:]
+        current = word
+    if current:
+        lines.append(current)
+    return lines
 
 
 def overlay_rollout(
@@ -265,17 +311,20 @@ def overlay_rollout(
         captions = _strings(stored) if stored is not None else [""] * steps
     if len(captions) != steps:
         raise ValueError(f"captions holds {len(captions)} entries for a trajectory of {steps} steps.")
+    # one panel height for the whole video: that of the longest wrapped caption
+    panel_width = int(images.shape[-1] if images.shape[-3] == 3 else images.shape[-2]) * int(scale)
+    lines = max([_MIN_CAPTION_LINES] + [len(wrap_caption(c, panel_width)) for c in captions if c])
     frames = []
     for t in range(steps):
         last = t == steps - 1 and final_image is None
         frames.append(
             overlay_frame(images[t], trajectory[t], caption=captions[t], step=t, outcome=success if last else None,
-                          scale=scale)
+                          scale=scale, caption_lines=lines)
         )
     if final_image is not None:
         frames.append(
             overlay_frame(final_image, trajectory[steps - 1], caption=captions[-1], keyframe=False, step=steps,
-                          outcome=success, scale=scale)
+                          outcome=success, scale=scale, caption_lines=lines)
         )
     frames += [frames[-1]] * max(int(hold), 0)
     return np.stack(frames)
@@ -288,7 +337,7 @@ def write_overlay_video(
     fps: float = 10.0,
     **kwargs,
 ) -> Path:
-    """:func:`overlay_rollout` written to ``path`` (``.mp4`` or ``.avi``) with :func:`~talker_rl.viz.write_video`.
+    """:func:`overlay_rollout` written to ``path`` (``.mp4`` H.264, ``.gif`` or ``.avi``) with :func:`~talker_rl.viz.write_video`.
 
     Args:
         trajectory (TensorDictBase): see :func:`overlay_rollout`.

@@ -103,7 +103,7 @@ def test_config_validation(kwargs, match):
 
 
 def test_cli_collect_and_envs(tmp_path, capsys):
-    assert main(["collect", "--env", "testing:point", "--episodes", "2", "--out", str(tmp_path),
+    assert main(["--json", "collect", "--env", "testing:point", "--episodes", "2", "--out", str(tmp_path),
                  "--image-size", "16", "--videos", "0"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["episodes"] == 2 and summary["videos"] == []

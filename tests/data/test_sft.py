@@ -78,3 +78,45 @@ def test_bad_input(demos):
         make_sft_buffer(demos / "d", chunk_size=0, action_tokenizer=TOKENIZER, batch_size=2)
     with pytest.raises(ValueError, match=r"Unknown captions 'some'"):
         make_sft_buffer(demos / "d", chunk_size=2, action_tokenizer=TOKENIZER, batch_size=2, captions="some")
+
+
+def test_prefetch_gives_the_same_batches_and_resumes_exactly(demos):
+    def make(prefetch, seed=0):
+        return make_sft_buffer(demos / "d", chunk_size=2, action_tokenizer=TOKENIZER, batch_size=5, captions="none",
+                               generator=torch.Generator().manual_seed(seed), prefetch=prefetch)
+
+    plain = make(0)
+    expected = [plain.sample() for _ in range(6)]
+    fetched = make(1)
+    assert fetched.buffer._prefetch_cap == 1  # a torchrl prefetching replay buffer
+    batches = [fetched.sample() for _ in range(3)]
+    # the generator already drew batch 4 in the prefetch thread; generator_state() is the state before that draw
+    state = fetched.generator_state()
+    fetched.buffer._prefetch_queue[0].result()  # the prefetch thread has drawn batch 4
+    assert not torch.equal(fetched.generator.get_state(), state)
+    batches += [fetched.sample() for _ in range(3)]
+    for got, want in zip(batches, expected):
+        assert torch.equal(got["index"], want["index"])
+        torch.testing.assert_close(got["vla_action", "tokens"], want["vla_action", "tokens"])
+        torch.testing.assert_close(got["observation", "image"], want["observation", "image"])
+    assert plain.generator_state().equal(plain.generator.get_state())  # without prefetch: the generator's state
+    resumed = make(1, seed=123)
+    resumed.generator.set_state(state)
+    assert [resumed.sample()["index"].tolist() for _ in range(3)] == [b["index"].tolist() for b in expected[3:]]
+
+
+def test_prefetch_bad_input(demos):
+    from talker_rl.data import RandomShift
+
+    generator = torch.Generator().manual_seed(0)
+    with pytest.raises(ValueError, match="prefetch must be 0 or 1, got 2: with more prefetch threads"):
+        make_sft_buffer(demos / "d", chunk_size=2, action_tokenizer=TOKENIZER, batch_size=2, captions="none",
+                        prefetch=2)
+    with pytest.raises(ValueError, match="prefetch=1 with an augment transform drawing from the sampler's generator"):
+        make_sft_buffer(demos / "d", chunk_size=2, action_tokenizer=TOKENIZER, batch_size=2, captions="none",
+                        generator=generator, augment=RandomShift(2, generator=generator), prefetch=1)
+    # an augmentation with its own generator is fine
+    data = make_sft_buffer(demos / "d", chunk_size=2, action_tokenizer=TOKENIZER, batch_size=2, captions="none",
+                           generator=generator, augment=RandomShift(2, generator=torch.Generator().manual_seed(1)),
+                           prefetch=1)
+    assert data.sample()["observation", "image"].shape[0] == 2

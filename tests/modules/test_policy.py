@@ -260,3 +260,77 @@ def test_logits_only_teacher_forcing_matches_acting():
                             batch_size=[])
     with pytest.raises(ValueError, match=r"prompts \(1, \d+\) and images \(2,\) disagree on the batch shape"):
         policy(mismatched, logits_only=True)
+
+
+def test_state_normalisation_is_applied_and_saved(tmp_path):
+    mean, std = [1.0, -2.0, 0.5, 3.0], [2.0, 0.5, 1.0, 4.0]
+    plain, normed = _policy(), _policy(state_mean=mean, state_std=std)
+    td = _td()
+    shifted = td.clone()
+    shifted["observation", "state"] = td["observation", "state"] * torch.tensor(std) + torch.tensor(mean)
+    # the same weights: the normalised policy on shifted states equals the plain one on the raw states
+    torch.testing.assert_close(
+        normed(shifted.clone()).get(("vla_action", "log_probs")), plain(td.clone()).get(("vla_action", "log_probs"))
+    )
+    again = InContextVLA.from_pretrained(normed.save_pretrained(tmp_path / "p"))
+    assert again.state_mean.tolist() == mean and again.state_std.tolist() == std
+    assert torch.equal(again(shifted.clone())["vla_action", "tokens"], normed(shifted.clone())["vla_action", "tokens"])
+    with pytest.raises(ValueError, match="state_mean and state_std go together"):
+        _policy(state_mean=mean)
+    with pytest.raises(ValueError, match=r"must hold state_dim=4 values, got 3 and 4"):
+        _policy(state_mean=mean[:3], state_std=std)
+    with pytest.raises(ValueError, match=r"state_std must be > 0"):
+        _policy(state_mean=mean, state_std=[1.0, 0.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match=r"need state_dim"):
+        _policy(state_dim=None, state_mean=mean, state_std=std)
+
+
+def test_local_mean_decoding_refines_the_greedy_chunk_only():
+    policy = _policy(action_decode="local-mean", decode_window=2).get_new_version(return_logits=True)
+    out = policy(_td())
+    logits = out["vla_action", "logits"]
+    centres = policy.action_tokenizer.decode(torch.arange(256).unsqueeze(-1).expand(256, 4)).T  # [A, bins]
+    probs = logits.softmax(-1)
+    top = logits.argmax(-1)
+    expected = torch.zeros(2, 2, 4)
+    for idx in torch.cartesian_prod(torch.arange(2), torch.arange(2), torch.arange(4)).tolist():
+        b, h, a = idx
+        lo, hi = max(int(top[b, h, a]) - 2, 0), min(int(top[b, h, a]) + 2, 255)
+        p = probs[b, h, a, lo : hi + 1]
+        expected[b, h, a] = (p * centres[a, lo : hi + 1]).sum() / p.sum()
+    torch.testing.assert_close(out["vla_action", "chunk"], expected)
+    assert torch.equal(out["vla_action", "tokens"], top)  # tokens and log-probs stay the argmax's
+    assert not out["vla_action", "chunk"].requires_grad
+    with set_exploration_type(ExplorationType.RANDOM):
+        sampled = policy(_td())
+    torch.testing.assert_close(sampled["vla_action", "chunk"], policy.action_tokenizer.decode(sampled["vla_action", "tokens"]))
+    with pytest.raises(ValueError, match=r"Unknown action_decode 'mean'"):
+        _policy(action_decode="mean")
+
+
+def test_number_embedding_offsets_number_tokens_only(tmp_path):
+    from talker_rl.modules import NumberEmbedding, number_token_values
+
+    tok = load_default_tokenizer()
+    values = number_token_values(tok)
+    ids = tok("the cube is at (40,52)")["input_ids"]
+    assert [float(values[i]) for i in ids if not torch.isnan(values[i])] == [40.0, 52.0]
+    emb = NumberEmbedding(values, 16, num_frequencies=3)
+    out = emb(torch.tensor([ids]))
+    numbers = ~torch.isnan(values[ids])
+    assert bool((out[0, ~numbers] == 0).all()) and bool((out[0, numbers] != 0).all())
+    # the offset is a linear map of the value code: [v, sin(pi 2^k v), cos(pi 2^k v)] with v = value / 100
+    v = torch.tensor(0.40)
+    angles = v * torch.pi * torch.tensor([1.0, 2.0, 4.0])
+    code = torch.cat([v.reshape(1), angles.sin(), angles.cos()])
+    torch.testing.assert_close(out[0, ids.index(tok.convert_tokens_to_ids("40"))], emb.proj(code))
+    policy = _policy(number_embedding=True)
+    plain = _policy()
+    td = _td(captions=[CAPTION, CAPTION.replace("(40,52)", "(41,52)")])
+    out = policy(td.clone())["vla_action", "log_probs"]
+    assert not torch.equal(out[0], out[1])
+    again = InContextVLA.from_pretrained(policy.save_pretrained(tmp_path / "p"))
+    assert again.number_embedding is not None and plain.number_embedding is None
+    torch.testing.assert_close(again(td.clone())["vla_action", "log_probs"], out)
+    with pytest.raises(ValueError, match=r"need num_frequencies >= 1 and scale > 0"):
+        NumberEmbedding(values, 16, num_frequencies=0)

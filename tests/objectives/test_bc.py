@@ -358,3 +358,49 @@ def test_vmap_over_the_batch():
     mapped = torch.vmap(lambda row: loss_fn(row.unsqueeze(0)).select("loss_action", "loss_text"))(td)
     for key in ("loss_action", "loss_text"):  # Eq. 2 sums are per sample: the same with or without vmap
         torch.testing.assert_close(mapped[key].squeeze(-1), reference[key], rtol=1e-5, atol=1e-5)
+
+
+def test_gaussian_targets_equal_a_hand_computed_cross_entropy():
+    policy = _policy()
+    td = _data(policy, "inject-action-only")
+    sigma = 1.5
+    out = MaskedBCLoss(policy, label_sigma=sigma, normalization="sum", reduction="none")(td)
+    logits = policy(td.copy(), logits_only=True)["vla_action", "logits"].float()
+    labels = td.get(TOKENS)
+    bins = torch.arange(256).float()
+    expected = torch.zeros(3)
+    for b in range(3):
+        for h in range(2):
+            for a in range(3):
+                q = torch.exp(-0.5 * ((bins - labels[b, h, a].float()) / sigma) ** 2)
+                q = q / q.sum()
+                expected[b] -= (q * logits[b, h, a].log_softmax(-1)).sum()
+    # the separator keeps its one-hot target: take it from the one-hot loss
+    one_hot = MaskedBCLoss(policy, normalization="sum", reduction="none")(td)["loss_action"]
+    hard = -logits.log_softmax(-1).gather(-1, labels.unsqueeze(-1)).squeeze(-1).sum((-2, -1))
+    torch.testing.assert_close(out["loss_action"], expected + (one_hot - hard), rtol=1e-5, atol=1e-4)
+
+
+def test_gaussian_targets_give_credit_to_near_misses_and_keep_the_mask():
+    policy = _policy()
+    td = _data(policy, "inject-action-only", pad=torch.tensor([[False, True], [False, False], [False, False]]))
+    loss = MaskedBCLoss(policy, label_sigma=2.0)
+    base = _loss_and_grads(loss, td)
+    masked = td.clone()
+    masked.get(TOKENS)[0, 1] = (masked.get(TOKENS)[0, 1] + 100) % 256  # a padded step: never read
+    _assert_same(base, _loss_and_grads(loss, masked))
+    # a logit bump one bin from the label lowers the loss only with soft targets
+    labels = td.get(TOKENS)
+    logits = torch.zeros(3, 2, 3, 256)
+    neighbour = torch.where(labels < 255, labels + 1, labels - 1)
+    near = logits.clone().scatter_(-1, neighbour.unsqueeze(-1), 5.0)
+    module = TensorDictModule(lambda x: x, in_keys=[("logits_in",)], out_keys=[schema.ACTION_LOGITS_KEY])
+    for sigma, lower in ((0.0, False), (2.0, True)):
+        fn = MaskedBCLoss(module, label_sigma=sigma, use_text_logits=False)
+        flat = fn(td.clone().set("logits_in", logits))["loss_action"]
+        bumped = fn(td.clone().set("logits_in", near))["loss_action"]
+        assert bool(bumped < flat) is lower, sigma
+    out = loss(td)
+    assert 0 <= float(out["action_bin_error"]) <= 255
+    with pytest.raises(ValueError, match=r"label_sigma must be >= 0 bins"):
+        MaskedBCLoss(policy, label_sigma=-1.0)

@@ -68,6 +68,20 @@ def test_same_episodes_for_any_number_of_envs(checkpoints):
     assert "| testing:point | " in first["table"]
 
 
+def test_parallel_env_backend_gives_the_same_episodes(checkpoints):
+    """evaluate(num_envs=3, backend="parallel"): a torchrl ParallelEnv, the same episodes as one serial worker."""
+    serial = evaluate(checkpoints["in-context"], replan_every=3, **EVAL)
+    parallel = evaluate(checkpoints["in-context"], replan_every=3, num_envs=3, backend="parallel", **EVAL)
+    assert parallel["protocol"]["env_backend"] == "parallel" and serial["protocol"]["env_backend"] == "serial"
+    assert _episodes(parallel) == _episodes(serial)
+    assert [r["seed"] for r in parallel["episodes"]] == [500, 501, 502]
+    assert all(r["decisions_with_evidence"] >= 1 for r in parallel["episodes"])  # the pipeline ran in the workers
+    with pytest.raises(ValueError, match=r"Unknown backend 'ray'. Available: \['serial', 'parallel'\]"):
+        evaluate(checkpoints["in-context"], backend="ray", **EVAL)
+    with pytest.raises(ValueError, match="videos=1 needs backend='serial'"):
+        evaluate(checkpoints["in-context"], backend="parallel", videos=1, out="unused", **EVAL)
+
+
 def test_bc_and_gen_cot_in_the_same_harness(checkpoints):
     bc = evaluate(checkpoints["bc"], **EVAL)
     assert bc["kind"] == "bc" and bc["protocol"]["caption_mode"] == "empty"
@@ -213,3 +227,25 @@ def test_cli_arguments_and_run(checkpoints):
         EvalConfig(policy="x", episodes=0)
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         EvalConfig(policy="x", num_envs=0)
+    with pytest.raises(ValueError, match=r"Unknown env_backend 'ray'. Available: \['serial', 'parallel'\]"):
+        EvalConfig(policy="x", env_backend="ray")
+    with pytest.raises(ValueError, match="videos=2 needs --env-backend serial"):
+        EvalConfig(policy="x", env_backend="parallel", videos=2)
+    args = parser.parse_args(["--policy", "x", "--env-backend", "parallel"])
+    assert dataclass_from_namespace(EvalConfig, args).env_backend == "parallel"
+
+
+def test_cli_prints_the_summary_table_first(checkpoints, tmp_path, capsys):
+    from talker_rl.cli import main
+
+    assert main(["eval", "--policy", checkpoints["bc"], "--env", "testing:point", "--episodes", "2", "--max-steps",
+                 "3", "--out", str(tmp_path / "ev")]) == 0
+    text = capsys.readouterr().out
+    table, _, rest = text.partition("\n\n")
+    lines = table.splitlines()
+    assert lines[0].startswith("| task | successes | success rate [95 % CI]") and lines[1].startswith("|---|")
+    stored = json.loads((tmp_path / "ev" / "results.json").read_text())
+    successes = sum(r["success"] for r in stored["episodes"])
+    assert lines[2].startswith(f"| testing:point | {successes}/2 | ")
+    # the summary of run() follows the table (its layout is the CLI's), without the table
+    assert str(tmp_path / "ev" / "results.json") in rest and "| testing:point |" not in rest

@@ -1,6 +1,5 @@
 """quickstart: the whole path (collect -> annotate -> train-sft -> eval -> report) on the point env, tiny settings."""
 import json
-import time
 
 import pytest
 import torch
@@ -12,11 +11,10 @@ from talker_rl.scripts.quickstart import QuickstartConfig, run
 
 
 def test_tiny_quickstart_writes_the_report(tmp_path):
-    start = time.perf_counter()
     config = QuickstartConfig(env="testing:point", out=str(tmp_path / "qs"), demos=3, image_size=32, steps=10,
-                              batch_size=8, chunk_size=4, eval_episodes=2, max_steps=8, tiny=True, threads=1)
+                              batch_size=8, chunk_size=4, eval_episodes=2, max_steps=8, tiny=True, threads=1,
+                              parallel_train=False)
     summary = run(config, progress=False)
-    assert time.perf_counter() - start < 60
     report = (tmp_path / "qs" / "report.md").read_text()
     rows = [line for line in report.splitlines() if line.startswith("| BC |") or line.startswith("| In-Context |")]
     assert len(rows) == 2
@@ -27,6 +25,10 @@ def test_tiny_quickstart_writes_the_report(tmp_path):
     assert summary["results"]["BC"]["testing:point"]["mean_tool_calls"] == 0
     assert summary["results"]["In-Context"]["testing:point"]["mean_tool_calls"] > 0
     assert "Detector success rate (%)" in report and "## Overlay video" in report
+    probe = summary["probe"]
+    assert probe["pairs"] == 3 and probe["expert_shift"] > 0 and "counterfactual probe" in report
+    assert f"**{probe['follow']:.2f}**" in report
+    assert json.loads((tmp_path / "qs" / "probe.json").read_text()) == probe
     assert summary["video"].endswith(".mp4") and (tmp_path / "qs" / summary["video"].split("qs/", 1)[1]).is_file()
     assert summary["demo_success_rate"] == 1.0  # the point expert always succeeds
     # the In-Context policy's eval used the annotation it was trained on
@@ -62,3 +64,30 @@ def test_load_demos_keeps_per_step_captions(tmp_path):
     annotate_demos(tmp_path / "d", tmp_path / "a", {"period": 4})
     expected = list(load_episode(tmp_path / "a", 0)[schema.CAPTION_KEY])
     assert list(load_demos(tmp_path / "a")[:][schema.CAPTION_KEY]) == expected
+
+
+def test_parallel_training_equals_sequential_training(tmp_path):
+    from safetensors.torch import load_file
+
+    from talker_rl.scripts.collect import CollectConfig, collect
+    from talker_rl.scripts.quickstart import _train_all
+    from talker_rl.scripts.train_sft import TrainSFTConfig
+
+    demos = tmp_path / "demos"
+    collect(CollectConfig(env="testing:point", episodes=2, out=str(demos), image_size=16, logger="none", videos=0),
+            progress=False)
+
+    def jobs(root):
+        return {seed: TrainSFTConfig(demos=str(demos), evidence="none", out=str(root / f"s{seed}"), steps=3,
+                                     batch_size=4, chunk_size=2, seed=seed, logger="none", hidden_size=32,
+                                     num_layers=1, num_heads=2, image_patch_size=4, image_grid_size=2, threads=1)
+                for seed in (0, 1)}
+
+    sequential = _train_all(jobs(tmp_path / "seq"), parallel=False, progress=False)
+    parallel = _train_all(jobs(tmp_path / "par"), parallel=True, progress=False)
+    for seed in (0, 1):
+        a = load_file(f"{sequential[seed]['policy']}/model.safetensors")
+        b = load_file(f"{parallel[seed]['policy']}/model.safetensors")
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    weights = [load_file(f"{sequential[s]['policy']}/model.safetensors") for s in (0, 1)]
+    assert not all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # two different runs

@@ -1,0 +1,448 @@
+"""Group rollouts of the GRPO stage: M sampled episodes from one initial state per group (paper Eq. 6).
+
+:func:`make_group_env` builds the batched env: ``num_envs`` workers (a
+multiple of the group size ``M``) of ``TransformedEnv(base, Compose(*evidence,
+StepCounter(max_steps), ChunkExecution(execute), SparseTaskReward(...)))``:
+the evidence transforms (optional) run on every env step, one outer step is
+one policy decision whose chunk is executed open loop, the step counter ends
+the episode at ``max_steps`` env steps and the sparse reward (Eq. 5) is paid
+once, on the decision that ends the episode.
+
+:func:`collect_groups` plays the groups in waves of ``num_envs // M``
+groups: before each wave, the ``M`` workers of group ``g`` are seeded with
+the group's seed (``env[gM:(g+1)M].set_seed(seed, static_seed=True)``: every
+worker receives the seed itself, the call :func:`~talker_rl.evaluation.run_episodes`
+makes per worker, so a seed gives the initial state it gives in evaluation),
+so they start from the same initial state (the evidence transforms derive their episode seed from
+that reset); the wave is played by ``env.rollout`` with the policy sampling
+under ``InteractionType.RANDOM``, until every worker's episode is done.
+Rows after a worker's episode end are dropped; each kept row is one decision
+with what the loss needs to recompute its log-probs (the policy's input
+keys: image, state, instruction, caption) and the sampled tokens, their
+behaviour log-probs, the chunk steps that were not executed
+(``action_is_pad``: the episode ended inside the chunk), the group id and the
+trajectory id.
+
+Why ``env.rollout`` and not a :class:`torchrl.collectors.Collector`
+(torchrl 0.14.1): a collector resets every sub-env as soon as its episode
+ends (``reset_when_done=False`` raises) and yields either ``frames_per_batch``
+frames or the first ``trajs_per_batch`` trajectories to *complete*. A group
+needs its ``M`` episodes to start together from one seeded state and all to
+finish before the advantage can be computed: with auto-reset, a worker that
+finishes early starts another episode with an unseeded (or, with a
+per-worker seed schedule, the next group's) initial state, and a batch of
+the first trajectories to complete holds the short episodes of the next
+group before the long ones of this group, so groups would be cut across
+batches and across policy versions. The wave structure (seed, reset, roll
+out until all done) is what ``env.rollout(auto_reset=False,
+break_when_all_done=True)`` does, with the same envs and transforms a
+collector would drive.
+
+Temperature: torchrl's :class:`~torchrl.modules.vla.VLAWrapperBase` has no
+sampling temperature, so :class:`TemperatureSampling` wraps a token policy
+and divides its action logits by ``temperature``. Give the *same* wrapper to
+the collection and to :class:`~talker_rl.objectives.GRPOLoss`: the behaviour
+log-probs, the current log-probs of the ratio and the reference log-probs
+are then all those of the tempered distribution (the convention of TRL's and
+verl's GRPO), and the ratio is 1 before the first update.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import torch
+from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.vla import VLAWrapperBase
+
+from talker_rl import schema
+
+__all__ = ["TemperatureSampling", "make_group_env", "collect_groups", "EPISODE_KEYS"]
+
+#: Keys of the per-episode TensorDict returned by :func:`collect_groups` (each ``[N]``).
+EPISODE_KEYS = ("group_id", "traj_id", "seed", "reward", "success", "format_ok", "decisions", "steps", "tool_calls")
+
+
+class TemperatureSampling(VLAWrapperBase):
+    """A token VLA policy whose action logits are divided by ``temperature`` (sampling and log-probs).
+
+    A :class:`~torchrl.modules.vla.VLAWrapperBase` around another one (e.g.
+    an :class:`~talker_rl.modules.InContextVLA`): ``_action_logits`` is the
+    wrapped policy's teacher-free logits pass (``logits_only=True``) divided
+    by ``temperature``; everything else is torchrl's: under
+    ``InteractionType.RANDOM`` it samples the tokens and writes
+    ``("vla_action", "tokens")``, ``("vla_action", "log_probs")`` ``[*B, H, A]``
+    (log-probs of the tempered distribution) and the decoded
+    ``("vla_action", "chunk")``; greedy otherwise; ``logits_only=True``
+    (what :class:`~talker_rl.objectives.GRPOLoss` calls) writes the tempered
+    logits. The parameters are the wrapped policy's (``self.model``).
+
+    Args:
+        policy (VLAWrapperBase): a policy with the ``"tokens"`` action head.
+
+    Keyword Args:
+        temperature (float): > 0. Default 1.0 (the policy's own distribution).
+        blank_captions (bool): feed ``""`` as the caption (a policy trained
+            without evidence, evaluated with empty captions). Default False.
+
+    Raises:
+        ValueError: for a non-positive temperature, a policy without token
+            head, or a Gen-CoT policy (``evidence="generate"``: its generated
+            evidence would be drawn again at loss time).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data.vla import UniformActionTokenizer
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> class Table(VLAWrapperBase):  # logits from a learnable table, whatever the observation
+        ...     def __init__(self):
+        ...         super().__init__(None, action_dim=1, chunk_size=1, action_head="tokens", vocab_size=2,
+        ...                          action_tokenizer=UniformActionTokenizer(2, low=-1.0, high=1.0, action_dim=1),
+        ...                          output_mode="both", log_probs_mode="token")
+        ...         self.table = torch.nn.Parameter(torch.tensor([[[0.0, 1.0]]]))
+        ...     def _predict_logits(self, td):
+        ...         return self.table.expand(*td.batch_size, 1, 1, 2)
+        >>> hot = TemperatureSampling(Table(), temperature=2.0)
+        >>> td = TensorDict({("observation", "image"): torch.zeros(3, 3, 4, 4),
+        ...                  ("observation", "state"): torch.zeros(3, 1), "language_instruction": "reach"}, [3])
+        >>> hot(td.copy(), logits_only=True)["vla_action", "logits"][0].flatten().tolist()
+        [0.0, 0.5]
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     out = hot(td.copy())
+        >>> out["vla_action", "tokens"].shape, out["vla_action", "chunk"].shape
+        (torch.Size([3, 1, 1]), torch.Size([3, 1, 1]))
+    """
+
+    def __init__(self, policy: VLAWrapperBase, *, temperature: float = 1.0, blank_captions: bool = False) -> None:
+        if not isinstance(policy, VLAWrapperBase) or policy.action_head != "tokens":
+            raise ValueError(
+                f"TemperatureSampling wraps a token VLA policy (a VLAWrapperBase with action_head='tokens'), got "
+                f"{type(policy).__name__}. Use an InContextVLA or another token policy."
+            )
+        if not float(temperature) > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}. Use 1.0 for the policy's own distribution.")
+        if getattr(policy, "evidence", "inject") == "generate":
+            raise ValueError(
+                "TemperatureSampling does not support Gen-CoT policies (evidence='generate'): the evidence they "
+                "write would be sampled again when the loss recomputes the log-probs. Train GRPO on an In-Context "
+                "or BC policy."
+            )
+        keys = policy.tensor_keys
+        super().__init__(
+            policy,
+            action_dim=policy.action_dim,
+            chunk_size=policy.chunk_size,
+            action_head="tokens",
+            vocab_size=policy.vocab_size,
+            action_tokenizer=policy.action_tokenizer,
+            output_mode="both",
+            log_probs_mode="token",
+            use_state=policy.use_state,
+            image_key=keys.image,
+            state_key=keys.state,
+            instruction_key=keys.instruction,
+            vla_action_key=keys.vla_action,
+            action_chunk_key=keys.action_chunk,
+            action_tokens_key=keys.action_tokens,
+            action_logits_key=keys.action_logits,
+            action_mask_key=keys.action_mask,
+            log_probs_key=keys.log_probs,
+        )
+        self.temperature = float(temperature)
+        self.blank_captions = bool(blank_captions)
+        self.caption_key = getattr(keys, "caption", None)
+        self.in_keys = list(policy.in_keys)
+
+    def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
+        data = tensordict.copy()
+        if self.blank_captions and self.caption_key is not None:
+            data.set(self.caption_key, NonTensorData("", batch_size=data.batch_size))
+        out = self.model(data, logits_only=True)
+        logits = out.get(self.model.tensor_keys.action_logits)
+        return logits / self.temperature if self.temperature != 1.0 else logits
+
+
+class _GroupWorker:
+    """Builds one worker env of :func:`make_group_env` (picklable when ``make_base`` and ``evidence`` are)."""
+
+    def __init__(self, make_base, evidence, max_steps: int, execute, success_weight: float, format_weight: float):
+        self.make_base = make_base
+        self.evidence = evidence
+        self.max_steps = int(max_steps)
+        self.execute = execute
+        self.success_weight = float(success_weight)
+        self.format_weight = float(format_weight)
+
+    def __call__(self):
+        from torchrl.envs import Compose, StepCounter, TransformedEnv
+
+        from talker_rl.transforms import ChunkExecution, SparseTaskReward
+
+        parts = list(self.evidence()) if self.evidence is not None else []
+        return TransformedEnv(
+            self.make_base(),
+            Compose(
+                *parts,
+                StepCounter(max_steps=self.max_steps),
+                ChunkExecution(execute=self.execute),
+                SparseTaskReward(success_weight=self.success_weight, format_weight=self.format_weight),
+            ),
+        )
+
+
+def make_group_env(
+    make_base: Callable[[], EnvBase],
+    *,
+    num_envs: int,
+    max_steps: int,
+    evidence: Callable[[], object] | None = None,
+    execute: int | None = None,
+    success_weight: float = 1.0,
+    format_weight: float = 0.1,
+    backend: Literal["serial", "parallel"] = "serial",
+    mp_start_method: str = "forkserver",
+):
+    """The batched env of the group rollouts (see the module docstring).
+
+    Args:
+        make_base (callable): builds one base env (a picklable factory for
+            ``backend="parallel"``: it runs in the worker processes).
+
+    Keyword Args:
+        num_envs (int): workers; a multiple of the group size given to
+            :func:`collect_groups` (``M`` plays one group per wave).
+        max_steps (int): env steps per episode (``StepCounter`` truncation).
+        evidence (callable, optional): builds the evidence transforms of a
+            worker (e.g. ``functools.partial(build_evidence, config)``).
+        execute (int, optional): actions executed per decision (``None``: the whole chunk).
+        success_weight, format_weight (float): ``alpha_s`` and ``alpha_f`` of
+            :class:`~talker_rl.transforms.SparseTaskReward`.
+        backend (str): ``"serial"`` (:class:`~torchrl.envs.SerialEnv`) or
+            ``"parallel"`` (:class:`~torchrl.envs.ParallelEnv`).
+        mp_start_method (str): start method of the ``ParallelEnv`` workers.
+
+    Returns:
+        The batched env; close it with ``env.close()``.
+
+    Raises:
+        ValueError: for ``num_envs < 1``, ``max_steps < 1`` or an unknown backend.
+
+    Examples:
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> env = make_group_env(lambda: PointTabletopEnv(image_size=16), num_envs=2, max_steps=4)
+        >>> env.batch_size, env.is_closed  # the workers start at the first reset
+        (torch.Size([2]), True)
+    """
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    if int(num_envs) < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+    if backend not in ("serial", "parallel"):
+        raise ValueError(f"Unknown backend {backend!r}. Available: ['serial', 'parallel'].")
+    worker = _GroupWorker(make_base, evidence, max_steps, execute, success_weight, format_weight)
+    if backend == "parallel":
+        return ParallelEnv(int(num_envs), worker, mp_start_method=mp_start_method)
+    return SerialEnv(int(num_envs), worker)
+
+
+def _first_done(done: torch.Tensor) -> torch.Tensor:
+    """Index of the first done step of each row of ``done`` ``[N, T]`` (``T`` when never done)."""
+    steps = torch.arange(done.shape[1]).expand_as(done)
+    return torch.where(done, steps, torch.full_like(steps, done.shape[1])).min(-1).values
+
+
+def collect_groups(
+    policy,
+    env: EnvBase | Callable[[], EnvBase],
+    *,
+    seeds: Sequence[int],
+    group_size: int,
+    max_steps: int,
+    evidence: Callable[[], object] | None = None,
+    execute: int | None = None,
+    success_weight: float = 1.0,
+    format_weight: float = 0.1,
+    group_offset: int = 0,
+    keep_keys: Sequence[NestedKey] = (),
+) -> tuple[TensorDictBase, TensorDictBase]:
+    """Play ``group_size`` sampled episodes from the initial state of each seed (see the module docstring).
+
+    Args:
+        policy (TensorDictModule): samples under ``InteractionType.RANDOM``
+            and writes ``("vla_action", "tokens")``, ``("vla_action",
+            "log_probs")`` and ``("vla_action", "chunk")`` (e.g. a
+            :class:`TemperatureSampling`); run without gradients.
+        env: the batched env of :func:`make_group_env` (reused across calls;
+            its ``num_envs`` a multiple of ``group_size``), or a base-env
+            factory, for which a one-wave serial env of ``group_size``
+            workers is built (with ``evidence``, ``execute``, the reward
+            weights) and closed.
+
+    Keyword Args:
+        seeds (sequence of int): one group per seed.
+        group_size (int): ``M`` >= 2 rollouts per group (the paper: 16).
+        max_steps (int): env steps per episode; the rollout plays at most
+            ``max_steps`` decisions (at least one step each).
+        evidence, execute, success_weight, format_weight: see
+            :func:`make_group_env` (used when ``env`` is a factory).
+        group_offset (int): id of the first group (ids ``group_offset + g``);
+            the trajectory ids are ``group_id * group_size + m``.
+        keep_keys (sequence of NestedKey): extra keys kept on each decision row.
+
+    Returns:
+        ``(decisions, episodes)``. ``decisions`` ``[D]``, one row per
+        decision: the policy's input keys, ``("vla_action", "tokens")`` and
+        ``("vla_action", "log_probs")`` ``[H, A]``, ``action_is_pad`` ``[H]``
+        (chunk steps not executed), ``group_id`` ``[1]``,
+        ``("collector", "traj_ids")`` ``[]``, ``("next", "reward")`` and
+        ``("next", "done")`` ``[1]`` (the sparse reward sits on the last
+        decision of each episode), ``("grpo", "episode_reward")`` ``[1]``.
+        ``episodes`` ``[len(seeds) * M]``, one row per episode, keys
+        :data:`EPISODE_KEYS`: ``reward`` (float), ``success`` and
+        ``format_ok`` (bool), ``decisions``, ``steps`` and ``tool_calls``
+        (the evidence transforms' calls over all tools, 0 without them).
+
+    Raises:
+        ValueError: for ``group_size < 2``, no seed, ``num_envs`` not a
+            multiple of ``group_size``, a policy that writes no tokens or
+            log-probs, or an episode that did not end within ``max_steps``
+            decisions.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data.vla import UniformActionTokenizer
+        >>> from torchrl.modules.vla import VLAWrapperBase
+        >>> from talker_rl.testing import PointTabletopEnv
+        >>> class Table(VLAWrapperBase):
+        ...     def __init__(self):
+        ...         super().__init__(None, action_dim=4, chunk_size=2, action_head="tokens", vocab_size=4,
+        ...                          action_tokenizer=UniformActionTokenizer(4, low=-1.0, high=1.0, action_dim=4),
+        ...                          output_mode="both", log_probs_mode="token")
+        ...         self.table = torch.nn.Parameter(torch.zeros(2, 4, 4))
+        ...     def _predict_logits(self, td):
+        ...         return self.table.expand(*td.batch_size, 2, 4, 4)
+        >>> decisions, episodes = collect_groups(Table(), lambda: PointTabletopEnv(image_size=16), seeds=[0, 1],
+        ...                                      group_size=2, max_steps=5)
+        >>> episodes["group_id"].tolist(), episodes["decisions"].tolist()  # 5 steps in chunks of 2: 3 decisions
+        ([0, 0, 1, 1], [3, 3, 3, 3])
+        >>> decisions["vla_action", "tokens"].shape, decisions["action_is_pad"][2].tolist()
+        (torch.Size([12, 2, 4]), [False, True])
+    """
+    group_size = int(group_size)
+    if group_size < 2:
+        raise ValueError(
+            f"group_size must be >= 2 for a group-relative advantage, got {group_size}. "
+            "Sample M >= 2 rollouts per initial state (the paper uses M=16)."
+        )
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds is empty: pass one seed per group.")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+    own_env = not isinstance(env, EnvBase)
+    if own_env:
+        env = make_group_env(
+            env, num_envs=group_size, max_steps=max_steps, evidence=evidence, execute=execute,
+            success_weight=success_weight, format_weight=format_weight,
+        )
+    try:
+        num_envs = int(env.batch_size[0])
+        if num_envs % group_size:
+            raise ValueError(
+                f"the env has {num_envs} workers, not a multiple of group_size={group_size}; build it with "
+                f"make_group_env(num_envs=k * {group_size})."
+            )
+        per_wave = num_envs // group_size
+        rows, episodes = [], []
+        for wave in range(math.ceil(len(seeds) / per_wave)):
+            wave_seeds = seeds[wave * per_wave : (wave + 1) * per_wave]
+            if env.is_closed:
+                env.start()
+            for g in range(per_wave):
+                # static_seed: every worker of the group gets the seed itself (SerialEnv and ParallelEnv chain it);
+                # extra groups of the last wave replay a seed of the wave and their episodes are dropped
+                workers = env if per_wave == 1 else env[g * group_size : (g + 1) * group_size]
+                workers.set_seed(wave_seeds[g % len(wave_seeds)], static_seed=True)
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                trajectory = env.rollout(
+                    int(max_steps), policy, tensordict=env.reset(), auto_reset=False,
+                    break_when_any_done=False, break_when_all_done=True,
+                )
+            used = len(wave_seeds) * group_size
+            first = wave * per_wave
+            wave_rows, wave_episodes = _split(
+                trajectory[:used], wave_seeds, group_size, group_offset + first, policy, keep_keys
+            )
+            rows += wave_rows
+            episodes.append(wave_episodes)
+    finally:
+        if own_env and not env.is_closed:
+            env.close()
+    return torch.cat(rows), torch.cat(episodes)
+
+
+def _split(trajectory, wave_seeds, group_size, first_group, policy, keep_keys):
+    """Decision rows and episode statistics of one wave ``[n, T]``."""
+    keys = getattr(policy, "tensor_keys", None)
+    tokens_key = keys.action_tokens if keys is not None else schema.ACTION_TOKENS_KEY
+    log_probs_key = keys.log_probs if keys is not None else schema.ACTION_LOG_PROBS_KEY
+    for key, what in ((tokens_key, "tokens"), (log_probs_key, "log-probs")):
+        if trajectory.get(key, None) is None:
+            raise ValueError(
+                f"the policy wrote no action {what} at {key!r}; use a token policy that samples under "
+                "InteractionType.RANDOM (e.g. TemperatureSampling(InContextVLA))."
+            )
+    nxt = trajectory.get("next")
+    n, length = trajectory.shape[:2]
+    done = nxt.get(schema.DONE_KEY).reshape(n, length, -1).any(-1)
+    last = _first_done(done)
+    if bool((last >= length).any()):
+        bad = (last >= length).nonzero().squeeze(-1).tolist()
+        raise ValueError(
+            f"episodes of workers {bad} did not end within {length} decisions; max_steps must bound the episode "
+            "(make_group_env's StepCounter(max_steps) truncates it at max_steps env steps)."
+        )
+    tokens = trajectory.get(tokens_key)
+    horizon = tokens.shape[-2]
+    executed = (nxt.get("step_count") - trajectory.get("step_count")).reshape(n, length, 1)
+    pad = torch.arange(horizon).expand(n, length, horizon) >= executed
+    reward = nxt.get(schema.REWARD_KEY).reshape(n, length, -1)[..., :1].float()
+    in_keys = [k for k in getattr(policy, "in_keys", []) if trajectory.get(k, None) is not None]
+    selected = {tokens_key, log_probs_key, *in_keys, *keep_keys}
+    rows, stats = [], {k: [] for k in EPISODE_KEYS}
+    tool_calls = nxt.get(schema.TOOL_CALLS_KEY, None)
+    format_ok = nxt.get(schema.FORMAT_OK_KEY, None)
+    for j in range(n):
+        end = int(last[j]) + 1
+        group = first_group + j // group_size
+        traj = group * group_size + j % group_size
+        row = trajectory[j, :end].select(*selected)
+        total = reward[j, :end].sum()
+        row.set(schema.ACTION_IS_PAD_KEY, pad[j, :end])
+        row.set(schema.GROUP_ID_KEY, torch.full((end, 1), group, dtype=torch.int64))
+        row.set(schema.TRAJ_IDS_KEY, torch.full((end,), traj, dtype=torch.int64))
+        row.set(("next", schema.REWARD_KEY), reward[j, :end])
+        row.set(("next", schema.DONE_KEY), done[j, :end].unsqueeze(-1))
+        row.set((schema.GRPO_KEY, "episode_reward"), total.expand(end, 1).clone())
+        rows.append(row)
+        stats["group_id"].append(group)
+        stats["traj_id"].append(traj)
+        stats["seed"].append(wave_seeds[j // group_size])
+        stats["reward"].append(float(total))
+        stats["success"].append(bool(nxt.get(schema.SUCCESS_KEY)[j, end - 1].any()))
+        stats["format_ok"].append(True if format_ok is None else bool(format_ok[j, end - 1].all()))
+        stats["decisions"].append(end)
+        stats["steps"].append(int(nxt.get("step_count")[j, end - 1]))
+        stats["tool_calls"].append(0 if tool_calls is None else int(tool_calls[j, end - 1].sum()))
+    dtypes = {"reward": torch.float32, "success": torch.bool, "format_ok": torch.bool}
+    episodes = TensorDict(
+        {k: torch.tensor(v, dtype=dtypes.get(k, torch.int64)) for k, v in stats.items()}, batch_size=[n]
+    )
+    return rows, episodes
