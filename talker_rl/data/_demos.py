@@ -474,7 +474,14 @@ def _has_data(path: Path) -> bool:
 
 
 def _drop_data(path: Path) -> None:
-    """Remove an episode's steps, keeping its record."""
+    """Remove an episode's steps, keeping its record.
+
+    The markers that :func:`_has_data` reads go first: a process killed in the
+    middle leaves an episode that counts as consolidated (its steps are in the
+    storage already), never one that looks complete with files missing.
+    """
+    for marker in (_BLOCK, _LEGACY_EPISODE_META):
+        (path / marker).unlink(missing_ok=True)
     for child in path.iterdir():
         if child.name == _RECORD:
             continue
@@ -552,6 +559,11 @@ class DemoWriter:
         # Leftovers of an episode interrupted while being written.
         for partial in (self.root / _EPISODES).glob("*.partial"):
             shutil.rmtree(partial)
+        # Leftovers of a consolidation killed while it dropped an episode's steps (markers already gone).
+        for index in self.completed():
+            episode = _episode_dir(self.root, index)
+            if not _has_data(episode) and any(child.name != _RECORD for child in episode.iterdir()):
+                _drop_data(episode)
         # Leftovers of an interrupted consolidation (see consolidate()).
         storage, old, new = (self.root / name for name in (_STORAGE, _STORAGE + ".old", _STORAGE + ".new"))
         if old.exists():

@@ -374,19 +374,25 @@ def save_policy(policy, directory: str | Path, record: dict) -> Path:
 
 
 class _GeneratorState:
-    """A ``torch.Generator`` as a checkpoint component (state_dict / load_state_dict)."""
+    """A ``torch.Generator`` as a checkpoint component (state_dict / load_state_dict).
 
-    def __init__(self, generator: torch.Generator) -> None:
+    ``state`` (optional) returns the state to save instead of the generator's
+    own: a prefetching SFT dataset's :meth:`~talker_rl.data.SFTDataset.generator_state`.
+    """
+
+    def __init__(self, generator: torch.Generator, state=None) -> None:
         self.generator = generator
+        self.state = state
 
     def state_dict(self) -> dict:
-        return {"state": self.generator.get_state()}
+        return {"state": self.state() if self.state is not None else self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.generator.set_state(state["state"])
 
 
-def training_checkpoint(policy, optimizer, sampler: torch.Generator, record: dict):
+def training_checkpoint(policy, optimizer, sampler: torch.Generator, record: dict, *, sampler_state=None,
+                        augment: torch.Generator | None = None):
     """The torchrl :class:`~torchrl.checkpoint.Checkpoint` of a train-sft run.
 
     Components: ``policy`` (written as :func:`save_policy` writes it, so a
@@ -400,6 +406,13 @@ def training_checkpoint(policy, optimizer, sampler: torch.Generator, record: dic
         optimizer (torch.optim.Optimizer): its optimizer.
         sampler (torch.Generator): the SFT dataset's generator.
         record (dict): the evidence record (:func:`write_evidence_record` keyword arguments).
+
+    Keyword Args:
+        sampler_state (callable, optional): returns the sampler state to save
+            (``dataset.generator_state`` of a prefetching dataset, whose
+            generator runs one draw ahead). Defaults to the generator's own state.
+        augment (torch.Generator, optional): the augmentation's own generator,
+            saved as the ``augment`` component (prefetching runs only).
 
     Examples:
         >>> import tempfile
@@ -427,7 +440,10 @@ def training_checkpoint(policy, optimizer, sampler: torch.Generator, record: dic
         def load(self, component, path, *, map_location, tensor_load_kwargs, args, kwargs):
             load_model(component, str(Path(path) / "model.safetensors"), strict=True)
 
-    checkpoint = Checkpoint(optimizer=optimizer, sampler=_GeneratorState(sampler), rng=GlobalRNGState())
+    components = {"optimizer": optimizer, "sampler": _GeneratorState(sampler, sampler_state), "rng": GlobalRNGState()}
+    if augment is not None:
+        components["augment"] = _GeneratorState(augment)
+    checkpoint = Checkpoint(**components)
     checkpoint.register(POLICY_DIR, policy, adapter=PolicyAdapter())
     return checkpoint
 

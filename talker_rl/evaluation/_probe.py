@@ -186,9 +186,11 @@ def counterfactual_probe(
     with set_interaction_type(InteractionType.DETERMINISTIC):
         factual = policy(factual_td).get(chunk_key).float()
         swapped = policy(counter_td).get(chunk_key).float()
-    mean = lambda chunk: chunk[..., dims].mean(-2)  # noqa: E731 - over the chunk's steps
-    response = mean(swapped) - mean(factual)
-    shift = mean(expert.roll(-1, 0)) - mean(expert)
+    def translation(chunk: torch.Tensor) -> torch.Tensor:  # mean over the chunk's steps
+        return chunk[..., dims].mean(-2)
+
+    response = translation(swapped) - translation(factual)
+    shift = translation(expert.roll(-1, 0)) - translation(expert)
     energy = float((shift**2).sum())
     if energy == 0:
         raise ValueError("the expert chunks of the probed episodes are all equal: there is no shift to follow.")

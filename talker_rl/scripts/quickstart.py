@@ -1,6 +1,6 @@
 """``talker-rl quickstart``: the first end-to-end run, env -> evidence -> captions -> policy -> evaluation.
 
-Reads top to bottom: the arguments, then :func:`run`, five stages under
+Reads top to bottom: the arguments, then :func:`run`, six stages under
 ``--out`` (default ``runs/quickstart``), each reusing what a previous run of
 the same command left there:
 
@@ -18,16 +18,24 @@ the same command left there:
 4. **eval**: each policy on ``--eval-episodes`` seeded episodes in the same
    harness (:func:`talker_rl.evaluation.evaluate`), one overlay video
    of the In-Context policy.
-5. **report**: ``<out>/report.md``: the result table (success rate with its
-   95 % Wilson interval, steps, tool calls, decision latency), the overlay
-   video, the data-engine table, and the exact settings.
+5. **probe**: the counterfactual-evidence probe of the In-Context policy at
+   step 0 of every annotated demo (:func:`talker_rl.evaluation.counterfactual_probe`)
+   -> ``<out>/probe.json``.
+6. **report**: ``<out>/report.md``: the result table (success rate with its
+   95 % Wilson interval, steps, tool calls, decision latency), the probe, the
+   overlay video, the data-engine table, and the exact settings.
 
-The defaults (robosuite Lift, 20 demos at 96 px, a width-64 2-layer policy,
-2000 training steps per policy, 10 evaluation episodes of at most 120 steps
-per policy) take about 12 minutes on 2 CPU cores (measured: collect 2.5 min,
-evaluation 2 min per policy, training about 0.08 s per step); the
-policies are small and briefly trained, so expect low success rates: the
-run shows the pipeline working end to end, not the paper's numbers.
+The defaults (robosuite Lift, 50 demos at 84 px from the expert that never
+turns the hand and lifts while its fingers still close, a width-64 2-layer
+policy trained for 2000 steps of batch 32 with the recipe of docs/recipe.md
+(Gaussian action targets, local-mean readout, normalised state, value-aware
+number embeddings), both policies trained at the same time in two processes,
+10 evaluation episodes of at most 120 steps per policy, replanning every 4
+steps) took 39 minutes on 2 CPU cores shared with other work (collect 5 min,
+annotate 1, train 28, evaluation 2.5 per policy); on an idle machine training
+is several times faster. Measured on that run: BC 3/10 and In-Context 3/10
+successes, counterfactual-probe follow 0.09: the run shows the pipeline
+working end to end and a first policy that succeeds, not the paper's numbers.
 ``--tiny`` shrinks the model and the steps for tests and smoke runs.
 """
 from __future__ import annotations
@@ -190,6 +198,8 @@ def format_report(config: QuickstartConfig, results: dict[str, dict], engine: di
         lines += [
             "## Overlay video",
             "",
+            f"![In-Context rollout]({Path(video).with_suffix('.gif').as_posix()})",
+            "",
             f"[{video}]({video}): magenta = gripper, green = object located by the detector, orange = VLM "
             "fallback, grey = abstained; a yellow border marks keyframes (the tools ran); the caption the policy "
             "read is printed below the image; SUCCESS / FAILURE on the last frame.",
@@ -228,6 +238,13 @@ def _train_all(jobs: dict, *, parallel: bool, progress: bool) -> dict[str, dict]
             for position, (label, job) in enumerate(jobs.items())
         }
         return {label: future.result() for label, future in futures.items()}
+
+
+def _gif_of(video: Path) -> Path:
+    """A GIF beside an MP4 (half the frames), so that the report shows the rollout in any Markdown viewer."""
+    from talker_rl.viz import read_video, video_info, write_video
+
+    return write_video(read_video(video)[::2], video.with_suffix(".gif"), fps=video_info(video)["fps"] / 2)
 
 
 def _probe(policy_dir: str, demos: Path, annotation) -> dict:
@@ -318,6 +335,7 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
         seconds[f"eval {label}"] = time.perf_counter() - tick
         if label == "In-Context" and results[label]["videos"]:
             video = str(Path(results[label]["videos"][0]).relative_to(out))
+            _gif_of(out / video)
     tick = time.perf_counter()
     probe = _probe(trained["In-Context"]["policy"], out / "demos-annotated", annotation)
     (out / "probe.json").write_text(json.dumps(probe, indent=1))

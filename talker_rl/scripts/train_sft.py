@@ -172,6 +172,8 @@ class TrainSFTConfig:
     """steps between logged metrics"""
     resume: bool = True
     """continue from the latest checkpoint of --out when there is one"""
+    prefetch: int = 0
+    """1: sample the next batch in a background thread while training on this one (0: off); with --augment shift the shifts then draw from their own generator (other batches than without prefetching)"""
     overwrite: bool = False
     """start over: move an existing run in --out aside to <out>.old-<timestamp> (nothing is deleted)"""
     logger: Literal["csv", "tensorboard", "wandb", "none"] = "csv"
@@ -216,6 +218,8 @@ class TrainSFTConfig:
             raise ValueError(f"label_sigma must be >= 0 bins, got {self.label_sigma}.")
         if self.action_decode not in ("argmax", "local-mean"):
             raise ValueError(f"Unknown action_decode {self.action_decode!r}. Available: ['argmax', 'local-mean'].")
+        if self.prefetch not in (0, 1):
+            raise ValueError(f"prefetch must be 0 or 1, got {self.prefetch} (one prefetch thread keeps the batches reproducible).")
         if self.augment_pad < 0:
             raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}.")
         if self.action_high <= self.action_low:
@@ -427,6 +431,8 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
     torch.manual_seed(config.seed)
     policy = _build_policy(config, facts)
     sampler = torch.Generator().manual_seed(config.seed)
+    # with prefetching the index draws run in a thread: the shifts need their own generator to stay reproducible
+    shifts = torch.Generator().manual_seed(config.seed + 1) if config.prefetch else sampler
     dataset = make_sft_buffer(
         config.demos,
         chunk_size=config.chunk_size,
@@ -434,8 +440,9 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
         batch_size=config.batch_size,
         generator=sampler,
         captions=config.evidence,
-        # the shifts draw from the sampler's generator: its saved state resumes both exactly
-        augment=RandomShift(config.augment_pad, generator=sampler) if config.augment == "shift" else None,
+        # without prefetching the shifts draw from the sampler's generator: its saved state resumes both exactly
+        augment=RandomShift(config.augment_pad, generator=shifts) if config.augment == "shift" else None,
+        prefetch=config.prefetch,
         transforms=[PromptTransform(policy.prompt_builder, scheme=config.scheme)],
     )
     annotation = read_annotation(config.demos) if config.evidence == "demos" else None
@@ -462,7 +469,10 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
     out.mkdir(parents=True, exist_ok=True)
     _write_config(out, config)
     start = 0
-    saver = training_checkpoint(policy, optimizer, sampler, record)
+    saver = training_checkpoint(
+        policy, optimizer, sampler, record, sampler_state=dataset.generator_state,
+        augment=shifts if shifts is not sampler else None,
+    )
     rotation = checkpoint_rotation(out, config.keep_checkpoints)
     checkpoint = None
     if config.resume:

@@ -295,3 +295,18 @@ def test_collect_reports_bytes_per_step(tmp_path):
     on_disk = sum(p.stat().st_size for p in tmp_path.rglob("*") if p.is_file() and "logs" not in p.parts)
     assert summary["bytes"] == on_disk
     assert summary["bytes_per_step"] == pytest.approx(on_disk / summary["steps"])
+
+
+def test_a_consolidation_killed_while_dropping_steps_leaves_readable_demos(tmp_path):
+    collect(CollectConfig(env="testing:point", episodes=2, out=str(tmp_path), image_size=16, videos=0, logger="none",
+                          max_steps=4), progress=False)
+    before = load_demos(tmp_path)[:].exclude("_string_codes").to_tensordict()
+    episode = tmp_path / "episodes" / "ep_000001"
+    # what a SIGKILL in the middle of dropping an episode's steps leaves: the markers are gone first, files remain
+    (episode / "final").mkdir(exist_ok=True)
+    (episode / "final" / "leftover.memmap").write_bytes(b"\0" * 8)
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    assert sorted(p.name for p in episode.iterdir()) == ["episode.json"]  # only the record: leftovers swept at start
+    assert writer.completed() == [0, 1]
+    after = load_demos(tmp_path)[:].exclude("_string_codes").to_tensordict()
+    assert (after == before).all()

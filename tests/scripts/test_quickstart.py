@@ -30,6 +30,8 @@ def test_tiny_quickstart_writes_the_report(tmp_path):
     assert f"**{probe['follow']:.2f}**" in report
     assert json.loads((tmp_path / "qs" / "probe.json").read_text()) == probe
     assert summary["video"].endswith(".mp4") and (tmp_path / "qs" / summary["video"].split("qs/", 1)[1]).is_file()
+    gif = (tmp_path / "qs" / summary["video"].split("qs/", 1)[1]).with_suffix(".gif")
+    assert gif.is_file() and f"]({gif.relative_to(tmp_path / 'qs').as_posix()})" in report
     assert summary["demo_success_rate"] == 1.0  # the point expert always succeeds
     # the In-Context policy's eval used the annotation it was trained on
     results = json.loads((tmp_path / "qs" / "eval-in-context" / "results.json").read_text())

@@ -172,3 +172,33 @@ def test_optional_loggers_offline(demos, tmp_path, kind, monkeypatch):
     summary = run(TrainSFTConfig(demos=str(demos), evidence="none", out=str(tmp_path / kind), steps=2, batch_size=4,
                                  log_every=1, **{**TINY, "logger": kind}), progress=False)
     assert summary["steps"] == 2 and any((tmp_path / kind / "logs").rglob("*"))
+
+
+def test_prefetching_resumes_exactly_and_without_augmentation_changes_nothing(demos, tmp_path, monkeypatch):
+    config = dict(demos=str(demos), evidence="none", steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2, **TINY)
+    plain = run(TrainSFTConfig(out=str(tmp_path / "plain"), **config), progress=False)
+    prefetched = run(TrainSFTConfig(out=str(tmp_path / "prefetched"), prefetch=1, **config), progress=False)
+    a, b = _state(plain["policy"]), _state(prefetched["policy"])
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the same batches: prefetching only moves the reads
+    # with shifts (their own generator under prefetching): a run killed after step 4 ends where an uninterrupted one does
+    shifted = dict(config, augment="shift", augment_pad=2, prefetch=1)
+    reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **shifted), progress=False)
+    original = MaskedBCLoss.forward
+    calls = {"n": 0}
+
+    def crash_on_fifth(self, td):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return original(self, td)
+
+    monkeypatch.setattr(MaskedBCLoss, "forward", crash_on_fifth)
+    with pytest.raises(KeyboardInterrupt):
+        run(TrainSFTConfig(out=str(tmp_path / "resumed"), **shifted), progress=False)
+    monkeypatch.setattr(MaskedBCLoss, "forward", original)
+    resumed = run(TrainSFTConfig(out=str(tmp_path / "resumed"), **shifted), progress=False)
+    assert resumed["start_step"] == 4
+    a, b = _state(reference["policy"]), _state(resumed["policy"])
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="prefetch must be 0 or 1, got 2"):
+        TrainSFTConfig(demos=str(demos), prefetch=2)
