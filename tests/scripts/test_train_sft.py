@@ -74,10 +74,8 @@ def _state(path):
     return policy.state_dict()
 
 
-def test_resume_continues_exactly(demos, tmp_path, monkeypatch):
-    config = dict(demos=str(demos), evidence="none", steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2, **TINY)
-    reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **config), progress=False)
-
+def _interrupt_at_fifth_step(monkeypatch, config) -> None:
+    """Run ``config`` until a KeyboardInterrupt in its fifth loss call (after the step-4 checkpoint)."""
     original = MaskedBCLoss.forward
     calls = {"n": 0}
 
@@ -89,8 +87,15 @@ def test_resume_continues_exactly(demos, tmp_path, monkeypatch):
 
     monkeypatch.setattr(MaskedBCLoss, "forward", crash_on_fifth)
     with pytest.raises(KeyboardInterrupt):
-        run(TrainSFTConfig(out=str(tmp_path / "resumed"), **config), progress=False)
+        run(config, progress=False)
     monkeypatch.setattr(MaskedBCLoss, "forward", original)
+
+
+def test_resume_continues_exactly(demos, tmp_path, monkeypatch):
+    config = dict(demos=str(demos), evidence="none", steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2, **TINY)
+    reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **config), progress=False)
+
+    _interrupt_at_fifth_step(monkeypatch, TrainSFTConfig(out=str(tmp_path / "resumed"), **config))
     assert latest_checkpoint(tmp_path / "resumed").name == "step-000000000004"
     resumed = run(TrainSFTConfig(out=str(tmp_path / "resumed"), **config), progress=False)
     assert resumed["start_step"] == 4
@@ -183,19 +188,7 @@ def test_prefetching_resumes_exactly_and_without_augmentation_changes_nothing(de
     # with shifts (their own generator under prefetching): a run killed after step 4 ends where an uninterrupted one does
     shifted = dict(config, augment="shift", augment_pad=2, prefetch=1)
     reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **shifted), progress=False)
-    original = MaskedBCLoss.forward
-    calls = {"n": 0}
-
-    def crash_on_fifth(self, td):
-        calls["n"] += 1
-        if calls["n"] == 5:
-            raise KeyboardInterrupt
-        return original(self, td)
-
-    monkeypatch.setattr(MaskedBCLoss, "forward", crash_on_fifth)
-    with pytest.raises(KeyboardInterrupt):
-        run(TrainSFTConfig(out=str(tmp_path / "resumed"), **shifted), progress=False)
-    monkeypatch.setattr(MaskedBCLoss, "forward", original)
+    _interrupt_at_fifth_step(monkeypatch, TrainSFTConfig(out=str(tmp_path / "resumed"), **shifted))
     resumed = run(TrainSFTConfig(out=str(tmp_path / "resumed"), **shifted), progress=False)
     assert resumed["start_step"] == 4
     a, b = _state(reference["policy"]), _state(resumed["policy"])
