@@ -22,6 +22,6 @@ PYTHON=${PYTHON:-python3}
 .venv/bin/python -m pip install -q --upgrade pip
 # The CPU build of torch 2.13.0 first: any other spec pulls a multi-GB CUDA build.
 .venv/bin/python -m pip install -q torch==2.13.0
-.venv/bin/python -m pip install -q torch==2.13.0 -e ".[dev,hf]"
+.venv/bin/python -m pip install -q torch==2.13.0 -e ".[dev,hf,docs,distributed]"
 .venv/bin/python -m pip check
 echo "setup: done (.venv ready)"

@@ -1,6 +1,7 @@
 """The ``talker-rl`` command line.
 
-Subcommands:
+Subcommands::
+
     collect       scripted demonstrations on disk (resumable), with an MP4 of a demo
     data-engine   annotate saved demos with evidence and captions (--write-to OUT: the captioned
                   demos + annotation.json); print the data-engine table
@@ -9,13 +10,16 @@ Subcommands:
     eval          success rates of a checkpoint over seeded episodes (--num-envs N workers), overlay
                   videos; prints the summary table
     quickstart    collect -> annotate -> train BC and In-Context -> eval -> report.md
+    experiment    a grid of experiments/*.toml: run (resumable, one folder per cell), aggregate
+                  (docs/results/ JSON, tables, plots), plan (cost), status
     envs          list the env names every command accepts
 
-Options of every subcommand (before or after its name):
+Options of every subcommand (before or after its name)::
+
     --json        print the summary as one JSON document on stdout, and nothing else there
                   (default: a table for people)
     --log-level   DEBUG, INFO, WARNING (default) or ERROR: robosuite's and torchrl's messages go
-                  through :mod:`logging` to stderr at this level (robosuite's warnings count as
+                  through Python's logging to stderr at this level (robosuite's warnings count as
                   INFO, its INFO as DEBUG); progress bars stay intact
     --debug       show the traceback of an error instead of its one line
 
@@ -42,11 +46,14 @@ import importlib
 import json
 import logging
 import math
+import re
 import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["main", "build_parser", "format_human", "COMMANDS", "EXPECTED_ERRORS", "LOG_LEVELS"]
+__all__ = [
+    "main", "build_parser", "format_human", "plain_text", "COMMANDS", "REQUIRED", "EXPECTED_ERRORS", "LOG_LEVELS",
+]
 
 #: subcommand -> (module, config class, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -68,6 +75,21 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "QuickstartConfig",
         "collect -> annotate -> train-sft -> eval, writes runs/quickstart/report.md",
     ),
+    "experiment": (
+        "talker_rl.experiments._command",
+        "ExperimentCommandConfig",
+        "a resumable experiment grid (experiments/*.toml): run, aggregate, plan, status",
+    ),
+}
+
+#: subcommand -> the fields its config rejects when empty ("<field> must be set" or "is required"): argparse marks
+#: their flags required, so ``--help`` shows them as such and a missing one fails at parse time (exit status 2).
+REQUIRED: dict[str, tuple[str, ...]] = {
+    "data-engine": ("demos",),
+    "train-sft": ("demos",),
+    "train-grpo": ("init",),
+    "eval": ("policy",),
+    "experiment": ("config",),
 }
 
 #: The exceptions the library documents for bad input: one line and exit status 2 (``--debug``: traceback).
@@ -92,6 +114,72 @@ _PATHS: dict[str, dict[str, str]] = {
 _ENV_FIELDS = {"collect": "env", "eval": "env", "quickstart": "env", "train-grpo": "env"}
 # Optional dependency -> the extra that installs it.
 _EXTRAS = {"transformers": "hf", "tokenizers": "hf", "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+# -- help for a terminal ------------------------------------------------------------------------
+# :role:`target`, :role:`~a.b.C`, :role:`text <target>` (Sphinx cross-references of the docstrings)
+_ROLE = re.compile(r":(?:[a-z]+:)?[a-z]+:`(~?)([^`<]*?)\s*(?:<[^`>]*>)?`")
+_LITERAL = re.compile(r"``(.+?)``", re.DOTALL)
+_DEFAULT = re.compile(r"\s*\(default: [^()]*\)$")
+
+
+def _role_text(match: re.Match) -> str:
+    tilde, text = match.group(1), match.group(2).strip()
+    return text.rsplit(".", 1)[-1] if tilde else text
+
+
+def plain_text(text: str) -> str:
+    """Docstring text (reStructuredText) as plain terminal text: what ``--help`` prints.
+
+    Sphinx roles become their text (``:func:`~a.b.f``` -> ``f``, ``:class:`a.B``` -> ``a.B``,
+    ``:doc:`the guide <guide>``` -> ``the guide``), double backticks are dropped, and a line
+    ending in ``::`` (a literal block follows) ends in ``:``.
+
+    Args:
+        text (str): reStructuredText, e.g. a module docstring.
+
+    Returns:
+        str: the same text without markup.
+
+    Examples:
+        >>> plain_text("The ``talker-rl`` command: see :func:`~talker_rl.rl.collect_groups` and :mod:`logging`::")
+        'The talker-rl command: see collect_groups and logging:'
+    """
+    text = _ROLE.sub(_role_text, text)
+    text = _LITERAL.sub(r"\1", text)
+    return re.sub(r"(?m)(\S)::$", r"\1:", re.sub(r"(?m)\s+::$", "", text))
+
+
+def _reflow(text: str, width: int) -> str:
+    """Refill the paragraphs at column 0 to ``width`` (removing markup leaves ragged lines); indented
+    blocks (tables, commands, literal blocks) keep their lines."""
+    import textwrap
+
+    blocks = re.split(r"\n\s*\n", textwrap.dedent(text).strip("\n"))
+    out = []
+    for block in blocks:
+        lines = block.splitlines()
+        if all(line and not line[0].isspace() for line in lines) and not lines[0].lstrip().startswith(("-", "*")):
+            out.append(textwrap.fill(" ".join(line.strip() for line in lines), width, break_on_hyphens=False,
+                                     break_long_words=False))
+        else:
+            out.append(block)
+    return "\n\n".join(out)
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions (the scripts' docstrings, line breaks kept) and argument help as plain text;
+    required options end in ``(required)`` instead of an empty default."""
+
+    def _format_text(self, text: str) -> str:
+        return super()._format_text(_reflow(plain_text(text), max(self._width - self._current_indent, 20)))
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = re.sub(r"\s*\(default: \)$", "", plain_text(action.help or ""))  # an empty default says nothing
+        if action.required and action.option_strings:
+            text = _DEFAULT.sub("", text).replace("(required)", "").replace("; required)", ")").rstrip(" ;,")
+            text = f"{text} (required)" if text else "(required)"
+        return text
 
 
 class _Parser(argparse.ArgumentParser):
@@ -120,20 +208,23 @@ def _common_options(parser: argparse.ArgumentParser, *, top: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``talker-rl`` parser, one subparser per command of :data:`COMMANDS` plus ``envs``."""
-    parser = _Parser(prog="talker-rl", description=__doc__.split("\n")[0])
+    parser = _Parser(
+        prog="talker-rl", description=__doc__.split("\n")[0], formatter_class=_HelpFormatter,
+        epilog="Run 'talker-rl COMMAND --help' for the options of a command.",
+    )
     _common_options(parser, top=True)
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (module_name, _, help_text) in COMMANDS.items():
         module = importlib.import_module(module_name)
         sub = commands.add_parser(
-            name,
-            help=help_text,
-            description=module.__doc__,
-            formatter_class=argparse.RawDescriptionHelpFormatter,
+            name, help=plain_text(help_text), description=module.__doc__, formatter_class=_HelpFormatter,
         )
         module.add_arguments(sub)
+        for action in sub._actions:
+            if action.dest in REQUIRED.get(name, ()) and action.option_strings:
+                action.required = True
         _common_options(sub, top=False)
-    envs = commands.add_parser("envs", help="list the available env names")
+    envs = commands.add_parser("envs", help="list the available env names", formatter_class=_HelpFormatter)
     _common_options(envs, top=False)
     return parser
 
@@ -379,7 +470,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             sys.stderr.write(f"{prog}: error: {_message(error)}\n")
             return 2
-        _write_summary(dict(summary), as_json=args.json, stream=stdout)
+        if dict(summary).get("rank", 0) == 0:  # under torchrun, rank 0 alone prints the summary
+            _write_summary(dict(summary), as_json=args.json, stream=stdout)
         return 0
 
 

@@ -34,6 +34,9 @@ __all__ = [
     "ACTION_KEY",
     "VLA_ACTION_KEY",
     "ACTION_CHUNK_KEY",
+    "ENSEMBLE_KEY",
+    "ENSEMBLE_PREDICTIONS_KEY",
+    "ENSEMBLE_VALID_KEY",
     "ACTION_IS_PAD_KEY",
     "ACTION_TOKENS_KEY",
     "validate_vla_tensordict",
@@ -115,6 +118,7 @@ __all__ = [
     "ZERO_VARIANCE_GROUP_KEY",
     "TOOL_CALL_PARSED_KEY",
     "FORMAT_OK_KEY",
+    "EPISODE_REWARD_KEY",
     "EVIDENCE_READ_KEY",
     # policy-driven tool calls (talker_rl.modules.ToolCallingPolicy)
     "TOOL_CALL_ROOT_KEY",
@@ -122,6 +126,10 @@ __all__ = [
     "TOOL_CALL_KEY",
     "TOOL_CALL_LOG_PROB_KEY",
     "TOOL_CALL_COUNT_KEY",
+    "REF_TOOL_CALL_LOG_PROB_KEY",
+    "TOOL_CALL_MASK_KEY",
+    "TOOL_CALL_TEXT_KEY",
+    "TOOL_CALL_TARGET_KEY",
     # prompt codes shared by the prompt builder and the losses
     "TEXT_LOGITS_KEY",
     "SEGMENT_PAD",
@@ -318,6 +326,16 @@ SEGMENT_ACTION: int = 6
 SCHEMES: tuple[str, ...] = ("inject-action-only", "inject-supervise-text", "generate")
 
 
+# -- temporal ensembling (talker_rl.transforms.TemporalEnsembling) ----------
+ENSEMBLE_KEY: NestedKey = "temporal_ensemble"
+#: The action chunks of the last ``H`` decisions, aligned to the current env
+#: step, float ``[H, H, A]``: entry ``[age, t]`` is what the decision ``age``
+#: steps ago predicted for step ``now + t`` (an observation, carried by ``step_mdp``).
+ENSEMBLE_PREDICTIONS_KEY: NestedKey = (ENSEMBLE_KEY, "predictions")
+#: Which entries of ``ENSEMBLE_PREDICTIONS_KEY`` hold a prediction, bool ``[H, H]``.
+ENSEMBLE_VALID_KEY: NestedKey = (ENSEMBLE_KEY, "valid")
+
+
 # -- GRPO stage (talker_rl.objectives.GRPOLoss) ----------------------------
 #: Action-token logits a token policy writes, float ``[H, A, V]`` (torchrl's
 #: ``VLAWrapperBase`` convention); any policy read by the losses writes them here.
@@ -344,6 +362,10 @@ TOOL_CALL_PARSED_KEY: NestedKey = (EVIDENCE_KEY, "tool_call_parsed")
 #: Every tool call of the episode so far parsed, bool ``[1]`` (state of
 #: :class:`~talker_rl.transforms.SparseTaskReward`, the format term of Eq. 5).
 FORMAT_OK_KEY: NestedKey = (EVIDENCE_KEY, "format_ok")
+#: Running sum of the episode's reward, float ``[1]`` (torchrl ``RewardSum``'s default key): an
+#: observation, so it survives an episode that ends inside an action chunk (the group env's outer step
+#: then carries the last executed step's observations, not its reward).
+EPISODE_REWARD_KEY: NestedKey = "episode_reward"
 #: Written by :class:`~talker_rl.evaluation.EvalPolicy` at every decision: the
 #: policy read (or wrote) non-empty evidence, bool ``[1]``.
 EVIDENCE_READ_KEY: NestedKey = ("eval", "evidence_read")
@@ -365,3 +387,15 @@ TOOL_CALL_LOG_PROB_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "log_prob")
 #: heuristic keyframe gate forced the tools); sum it over an episode for the
 #: paper's tool calls per episode.
 TOOL_CALL_COUNT_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "count")
+#: The same call token's log-probability under the frozen reference (SFT) policy, float ``[]`` per row.
+REF_TOOL_CALL_LOG_PROB_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "ref_log_prob")
+#: The call decision enters the GRPO ratio and KL, bool ``[]`` per row (optional; without it every
+#: stored call token enters).
+TOOL_CALL_MASK_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "mask")
+#: A tool call written as text in the schema ``<call>{"tool": "locate", "objects": [...]}</call>``, str
+#: per row, ``""`` when the policy acts directly. At the root (strings in a sub-tensordict that holds
+#: tensors break torchrl 0.14.1's ParallelEnv, see ``OBJECT_NAMES_KEY``).
+TOOL_CALL_TEXT_KEY: NestedKey = "tool_call_text"
+#: SFT label of the call decision, bool ``[1]``: the demo step's stored caption is non-empty (the tools ran
+#: there), written by :class:`~talker_rl.modules.CallTargetFromCaption` for ``train-sft --call-coef``.
+TOOL_CALL_TARGET_KEY: NestedKey = (TOOL_CALL_ROOT_KEY, "target")

@@ -101,7 +101,7 @@ class EvidenceConfig:
         return cls(**{k: data[k] for k in names if k in data})
 
 
-def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None, traj_key=None):
+def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None, traj_key=None, device=None):
     """The evidence pipeline followed by the caption renderer, as one :class:`~torchrl.envs.Compose`.
 
     Wrap an env with it (``TransformedEnv(env, build_evidence(config))``) or
@@ -116,6 +116,9 @@ def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None
         time_dim (int, optional), traj_key (NestedKey, optional): the time
             mode of the transforms' ``forward`` on stored data (see
             :func:`~talker_rl.transforms.make_evidence_pipeline`).
+        device (torch.device or str, optional): where the transformers
+            models of ``backend="hf"`` run (they move their inputs there);
+            ignored by the oracle tools. Default: each backend's default (CPU).
 
     Raises:
         ValueError: for an invalid config.
@@ -130,8 +133,12 @@ def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None
     from talker_rl.transforms import CaptionRenderer
 
     config = EvidenceConfig.from_dict(config)
+    hf_models = None
+    if device is not None and config.backend == "hf":
+        hf_models = {role: {"device": str(device)} for role in ("depth", "detector", "vlm")}
     pipeline = make_evidence_pipeline(
         backend=config.backend,
+        hf_models=hf_models,
         period=config.period or None,
         decision_every=config.decision_every,
         cascade=config.cascade,
@@ -171,6 +178,7 @@ def annotate_demos(
     *,
     episodes: int = 0,
     examples: int = 3,
+    device=None,
 ) -> dict:
     """Run the evidence pipeline and the caption renderer over stored demos; optionally write them captioned.
 
@@ -191,6 +199,8 @@ def annotate_demos(
     Keyword Args:
         episodes (int): annotate only the first ``episodes`` episodes (0: all).
         examples (int): example captions to return.
+        device (torch.device or str, optional): where the transformers models
+            of ``backend="hf"`` run (see :func:`build_evidence`).
 
     Returns:
         The data-engine statistics (:meth:`~talker_rl.data.DataEngineStats.summary`)
@@ -225,7 +235,7 @@ def annotate_demos(
     manifest = read_manifest(source)
     if target is not None and Path(target).resolve() == Path(source).resolve():
         raise ValueError(f"target must differ from source ({str(source)!r}): the annotated demos are a new directory.")
-    transforms = build_evidence(config, time_dim=-1)  # each stored episode is one trajectory [T]
+    transforms = build_evidence(config, time_dim=-1, device=device)  # each stored episode is one trajectory [T]
     renderer = transforms[-1]
     writer = None
     if target is not None:

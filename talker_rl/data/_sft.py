@@ -190,11 +190,13 @@ class SFTDataset:
 
     Built by :func:`make_sft_buffer`; attributes: ``buffer``, ``transform``,
     ``generator`` (the sampler's RNG: save :meth:`generator_state` for an
-    exact resume), ``action_dim``, ``state_dim``, ``has_captions``, ``prefetch``.
+    exact resume), ``action_dim``, ``state_dim``, ``has_captions``, ``prefetch``,
+    ``batch_size`` (rows of a global batch), ``augment``, ``device`` (where
+    the batches go), ``rank`` / ``world_size`` (set by :meth:`shard`).
     """
 
     def __init__(self, buffer, transform, *, generator, action_dim: int, state_dim: int | None, has_captions: bool,
-                 prefetch: int = 0):
+                 prefetch: int = 0, batch_size: int | None = None, augment=None, device=None):
         self.buffer = buffer
         self.transform = transform
         self.generator = generator
@@ -202,6 +204,10 @@ class SFTDataset:
         self.state_dim = state_dim
         self.has_captions = bool(has_captions)
         self.prefetch = int(prefetch)
+        self.batch_size = buffer.batch_size if batch_size is None else int(batch_size)
+        self.augment = augment
+        self.device = None if device is None else torch.device(device)
+        self.rank, self.world_size = 0, 1
         # with prefetching: the generator state before each index draw not yet consumed by sample()
         self._states: collections.deque = collections.deque()
         self._lock = threading.Lock()
@@ -220,12 +226,84 @@ class SFTDataset:
         return len(self.buffer)
 
     def sample(self) -> TensorDictBase:
-        """One training batch ``[batch_size]``."""
+        """One training batch ``[batch_size]`` (this rank's ``[batch_size / world_size]`` shard after :meth:`shard`)."""
+        if self.world_size > 1:
+            return self._sample_shard()
         data = self.buffer.sample()
         if self.prefetch:
             with self._lock:
                 self._states.popleft()  # the draw of this batch
-        return self.transform(data)
+        return self._to_device(self.transform(data))
+
+    def shard(self, rank: int, world_size: int) -> SFTDataset:
+        """Make :meth:`sample` return rank ``rank``'s disjoint shard of each global batch (``torchrun``).
+
+        Every rank draws the same ``batch_size`` indices from its generator
+        (seeded alike on every rank, so the generators stay equal) and
+        reads, transforms and returns rows ``[rank * b, (rank + 1) * b)``
+        with ``b = batch_size / world_size``. The union of the shards is the
+        batch one process draws, and the generator state does not depend on
+        the world size. An augmentation gets its randomness per batch from a
+        seed drawn from that generator plus the rank (its own generator is
+        re-seeded), so its draws do not desynchronise the ranks; these are
+        other (equally random) shifts than in one process. ``world_size=1``
+        restores the plain sampling. Returns ``self``.
+
+        Raises:
+            ValueError: when ``batch_size`` is not a multiple of
+                ``world_size``, ``rank`` is outside ``[0, world_size)``, with
+                prefetching (``prefetch=1``: the prefetch thread samples whole
+                batches), or with an augmentation drawing from the sampler's
+                generator (give it its own ``torch.Generator``).
+
+        Examples:
+            >>> import tempfile
+            >>> from torchrl.data.vla import UniformActionTokenizer
+            >>> from talker_rl.scripts.collect import CollectConfig, collect
+            >>> root = tempfile.mkdtemp()
+            >>> _ = collect(CollectConfig(env="testing:point", episodes=2, out=root, image_size=32, logger="none",
+            ...                           videos=0), progress=False)
+            >>> def rows(rank, world):
+            ...     data = make_sft_buffer(root, chunk_size=2, captions="none", batch_size=4,
+            ...         generator=torch.Generator().manual_seed(0),
+            ...         action_tokenizer=UniformActionTokenizer(256, low=-1.0, high=1.0, action_dim=4))
+            ...     return data.shard(rank, world).sample()["index"].tolist()
+            >>> rows(0, 2) + rows(1, 2) == rows(0, 1)
+            True
+        """
+        from talker_rl.distributed import shard_slice
+
+        rank, world_size = int(rank), int(world_size)
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"need 0 <= rank < world_size, got rank={rank}, world_size={world_size}.")
+        shard_slice(self.batch_size, rank=rank, world_size=world_size)
+        if world_size > 1 and self.prefetch:
+            raise ValueError(
+                f"prefetch=1 cannot be sharded over {world_size} ranks (the prefetch thread samples whole batches); "
+                "pass prefetch=0 (train-sft --prefetch 0) under torchrun."
+            )
+        if world_size > 1 and getattr(self.augment, "generator", None) is self.generator:
+            raise ValueError(
+                "an augment transform drawing from the sampler's generator cannot be sharded (its draws would "
+                "desynchronise the ranks' generators); give it its own torch.Generator."
+            )
+        self.rank, self.world_size = rank, world_size
+        return self
+
+    def _sample_shard(self) -> TensorDictBase:
+        from talker_rl.distributed import shard_slice
+
+        index, _ = self.buffer.sampler.sample(self.buffer.storage, self.batch_size)
+        generator = getattr(self.augment, "generator", None)
+        if generator is not None:
+            seed = int(torch.randint(2**62, (), generator=self.generator))
+            generator.manual_seed(seed + self.rank)
+        return self.rows(torch.as_tensor(index)[shard_slice(self.batch_size, rank=self.rank, world_size=self.world_size)])
+
+    def _to_device(self, data: TensorDictBase) -> TensorDictBase:
+        if self.device is None or self.device.type == "cpu":  # the storage's rows are CPU tensors already
+            return data
+        return data.to(self.device, non_blocking=True)
 
     def generator_state(self) -> torch.Tensor:
         """The generator state that replays the next batch (save it for an exact resume).
@@ -242,7 +320,7 @@ class SFTDataset:
         """The training samples of storage rows ``index`` ``[n]``."""
         data = self.buffer[index]
         data.set("index", torch.as_tensor(index))
-        return self.transform(data)
+        return self._to_device(self.transform(data))
 
 
 def make_sft_buffer(
@@ -256,6 +334,7 @@ def make_sft_buffer(
     augment: Transform | None = None,
     transforms: Sequence[Transform] = (),
     prefetch: int = 0,
+    device: torch.device | str | None = None,
 ) -> SFTDataset:
     """The SFT dataset over a demo directory's replay buffer (see the module docstring).
 
@@ -276,6 +355,9 @@ def make_sft_buffer(
             background thread (``TensorDictReplayBuffer(prefetch=1)``); ``0``
             (default): no prefetching. The batches are the same either way;
             see the module docstring for resuming with it.
+        device (torch.device or str, optional): where ``sample()`` and
+            ``rows()`` put the batches (the policy's device). Defaults to
+            None: left on the CPU, where the storage is.
 
     Returns:
         An :class:`SFTDataset`.
@@ -367,7 +449,7 @@ def make_sft_buffer(
     buffer.set_rng(generator)
     return SFTDataset(
         buffer, Compose(*parts), generator=generator, action_dim=actions.shape[-1], state_dim=state_dim,
-        has_captions=captioned, prefetch=int(prefetch),
+        has_captions=captioned, prefetch=int(prefetch), batch_size=int(batch_size), augment=augment, device=device,
     )
 
 

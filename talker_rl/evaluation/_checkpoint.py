@@ -173,7 +173,7 @@ def latest_checkpoint(out: str | Path) -> Path | None:
     return None
 
 
-def load_latest_intact(checkpoint, out: str | Path) -> Path | None:
+def load_latest_intact(checkpoint, out: str | Path, *, map_location=None) -> Path | None:
     """Load the newest intact checkpoint of ``<out>/checkpoints`` into ``checkpoint``; return its path.
 
     Newest first, each candidate is verified (:func:`verify_checkpoint`) and
@@ -187,6 +187,10 @@ def load_latest_intact(checkpoint, out: str | Path) -> Path | None:
     Args:
         checkpoint: the run's :func:`training_checkpoint`.
         out: the run directory.
+
+    Keyword Args:
+        map_location (torch.device, optional): where the saved tensors go (a
+            checkpoint written on a GPU resumes on the CPU). Default: where they were saved.
 
     Returns:
         The loaded checkpoint's path, or ``None`` when there is none.
@@ -202,7 +206,7 @@ def load_latest_intact(checkpoint, out: str | Path) -> Path | None:
         reason = verify_checkpoint(path)
         if reason is None:
             try:
-                checkpoint.load(path)
+                checkpoint.load(path, map_location=map_location)
             except Exception as error:  # noqa: BLE001 - any failure to load is a corrupt checkpoint
                 reason = f"cannot be loaded ({type(error).__name__}: {error})"
         if reason is not None:
@@ -440,7 +444,18 @@ def training_checkpoint(policy, optimizer, sampler: torch.Generator, record: dic
         def load(self, component, path, *, map_location, tensor_load_kwargs, args, kwargs):
             load_model(component, str(Path(path) / "model.safetensors"), strict=True)
 
-    components = {"optimizer": optimizer, "sampler": _GeneratorState(sampler, sampler_state), "rng": GlobalRNGState()}
+    class PortableRNGState(GlobalRNGState):
+        """The global RNG states; CUDA generators restored only as far as this machine has them (CPU resume)."""
+
+        def load_state_dict(self, state_dict):
+            state = dict(state_dict)
+            cuda = state.pop("torch_cuda", None)
+            super().load_state_dict(state)
+            if cuda is not None and torch.cuda.is_available():
+                for index, rng in enumerate(list(cuda)[: torch.cuda.device_count()]):
+                    torch.cuda.set_rng_state(rng.cpu(), index)
+
+    components = {"optimizer": optimizer, "sampler": _GeneratorState(sampler, sampler_state), "rng": PortableRNGState()}
     if augment is not None:
         components["augment"] = _GeneratorState(augment)
     checkpoint = Checkpoint(**components)

@@ -128,11 +128,13 @@ def evaluate(
     max_steps: int = 0,
     wait_steps: int = 0,
     replan_every: int = 0,
+    temporal_ensemble: float | None = None,
     evidence: Literal["auto", "pipeline", "none"] = "auto",
     image_size: int = 0,
     num_envs: int = 1,
     backend: Literal["serial", "parallel"] = "serial",
     mp_start_method: str = "forkserver",
+    device: str = "cpu",
     videos: int = 0,
     video_scale: int = 3,
     out: str | Path | None = None,
@@ -150,12 +152,20 @@ def evaluate(
         max_steps (int): policy steps per episode (0: the env's horizon).
         wait_steps (int): no-op steps first, not counted.
         replan_every (int): steps between decisions (0: the whole chunk).
+        temporal_ensemble (float, optional): ACT's temporal ensemble with
+            coefficient ``m >= 0``: the policy decides every env step and the
+            env executes the weighted mean of every chunk that predicted the
+            step (:class:`~talker_rl.transforms.TemporalEnsembling`; needs
+            ``replan_every`` 0 or 1). ``None`` (default): open-loop chunks.
         evidence (str): ``"auto"``, ``"pipeline"`` or ``"none"`` (see the protocol).
         image_size (int): camera size (0: the training size).
         num_envs (int): env workers; results do not depend on it.
         backend (str): ``"serial"`` (a torchrl ``SerialEnv``, one process) or
             ``"parallel"`` (a ``ParallelEnv``, one process per worker); results
             do not depend on it (see :func:`~talker_rl.evaluation.make_eval_env`).
+        device (str): the policy's device (``auto``, ``cpu``, ``cuda``,
+            ``cuda:N``, ``mps``; :func:`talker_rl._device.resolve_device`):
+            its forwards run there, the envs stay on the CPU.
         mp_start_method (str): start method of the ``ParallelEnv`` workers
             (``"forkserver"`` or ``"spawn"``).
         videos (int): episodes per task saved as overlay MP4s (needs ``out``;
@@ -173,7 +183,7 @@ def evaluate(
             config (unless ``evidence="none"``), an unknown env name, a policy
             whose action dim, state dim or image size does not match the env,
             ``replan_every`` above the policy's ``chunk_size``, ``num_envs < 1``,
-            an unknown ``backend``, or ``videos`` with ``backend="parallel"``.
+            an unknown ``backend`` or device, or ``videos`` with ``backend="parallel"``.
 
     Examples:
         >>> results = evaluate("runs/quickstart/in-context", env="robosuite:Lift", episodes=2)  # doctest: +SKIP
@@ -199,6 +209,9 @@ def evaluate(
             f"videos={videos} needs backend='serial': the frames are recorded in the worker envs, which a "
             "ParallelEnv keeps in other processes. Pass videos=0, or backend='serial' (--env-backend serial)."
         )
+    from talker_rl._device import resolve_device
+
+    device = resolve_device(device, argument="device")
     loaded = load_policy(checkpoint)
     names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
     if not names:
@@ -218,7 +231,19 @@ def evaluate(
         )
     trained_size = loaded.get("image_size")
     size = int(image_size) or (tuple(trained_size) if trained_size else 0)
-    execute = int(replan_every) or policy.chunk_size
+    if temporal_ensemble is not None:
+        if not float(temporal_ensemble) >= 0:
+            raise ValueError(f"temporal_ensemble must be >= 0 (ACT's m, e.g. 0.01) or None, got {temporal_ensemble}.")
+        if int(replan_every) > 1:
+            raise ValueError(
+                f"temporal_ensemble decides every env step, but replan_every={replan_every}; pass replan_every 0 or 1."
+            )
+        if int(wait_steps) > 0:
+            raise ValueError(
+                f"temporal_ensemble starts deciding at the reset, but wait_steps={wait_steps}; pass wait_steps=0."
+            )
+    # with the ensemble the policy decides every step and hands its whole chunk to the transform
+    execute = 1 if temporal_ensemble is not None else (int(replan_every) or policy.chunk_size)
     out = None if out is None else Path(out)
     protocol = {
         "episodes_per_task": int(episodes),
@@ -226,6 +251,7 @@ def evaluate(
         "max_steps": int(max_steps),
         "wait_steps": int(wait_steps),
         "replan_every": execute,
+        "temporal_ensemble": None if temporal_ensemble is None else float(temporal_ensemble),
         "chunk_size": policy.chunk_size,
         "caption_mode": mode,
         "annotation": loaded.get("evidence") if mode == "pipeline" else None,
@@ -233,9 +259,12 @@ def evaluate(
         "image_size": list(size) if isinstance(size, tuple) else (size or None),
         "num_envs": int(num_envs),
         "env_backend": backend,
+        "device": str(device),
         "greedy": True,
     }
-    wrapped = EvalPolicy(policy, caption_mode=mode, execute=execute)
+    policy.to(device)
+    wrapped = EvalPolicy(policy, caption_mode=mode, execute=None if temporal_ensemble is not None else execute,
+                         decision_steps=1 if temporal_ensemble is not None else None, device=device)
     # keyframes fall on this run's decisions: the gate counts the actions executed per decision
     evidence_config = None
     if mode == "pipeline":
@@ -261,6 +290,7 @@ def evaluate(
             make_base, num_envs=min(int(num_envs), int(episodes)),
             evidence=functools.partial(build_evidence, evidence_config) if mode == "pipeline" else None,
             record=want_videos, backend=backend, mp_start_method=mp_start_method,
+            temporal_ensemble=None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble)),
         )
         bar = tqdm(total=int(episodes), desc=f"eval {name}", unit="episode", disable=not progress)
 

@@ -204,8 +204,16 @@ class EvalPolicy(TensorDictModuleBase):
             ``"empty"`` (every caption ``""``: a plain VLA) or ``"generate"``
             (the policy writes its own evidence at ``generated_caption_key``).
         execute (int, optional): keep the first ``execute`` actions of each chunk (``None``: all).
+        decision_steps (int, optional): env steps one decision executes when a
+            transform after the chunk execution shortens the chunk (a
+            :class:`~talker_rl.transforms.TemporalEnsembling`: 1); ``None``
+            (default): the (cut) chunk length. :func:`run_episodes` sizes the
+            rollouts with it.
         chunk_key (NestedKey): the policy's output. Defaults to ``("vla_action", "chunk")``.
         caption_key, generated_caption_key (NestedKey): evidence keys.
+        device (torch.device, optional): run the policy's forwards there (the
+            inputs are moved to it, the chunk comes back to the CPU); ``None``:
+            where the inputs are.
 
     Rows whose ``"done"`` is set are not evaluated (they are not stepped).
     ``times`` collects the wall time of each row forward (seconds) and
@@ -230,9 +238,11 @@ class EvalPolicy(TensorDictModuleBase):
         *,
         caption_mode: Literal["pipeline", "empty", "generate"] = "pipeline",
         execute: int | None = None,
+        decision_steps: int | None = None,
         chunk_key: NestedKey = schema.ACTION_CHUNK_KEY,
         caption_key: NestedKey = schema.CAPTION_KEY,
         generated_caption_key: NestedKey = schema.GENERATED_CAPTION_KEY,
+        device: torch.device | None = None,
     ) -> None:
         super().__init__()
         if caption_mode not in ("pipeline", "empty", "generate"):
@@ -242,10 +252,14 @@ class EvalPolicy(TensorDictModuleBase):
         self.policy = policy
         self.caption_mode = caption_mode
         self.execute = None if execute is None else int(execute)
+        if decision_steps is not None and int(decision_steps) < 1:
+            raise ValueError(f"decision_steps must be >= 1 or None, got {decision_steps}.")
+        self.decision_steps = None if decision_steps is None else int(decision_steps)
         self.chunk_key = chunk_key
         self.caption_key = caption_key
         self.generated_caption_key = generated_caption_key
         self.in_keys = list(policy.in_keys)
+        self.device = None if device is None else torch.device(device)
         self.out_keys = [chunk_key, EVIDENCE_READ_KEY]
         self.times: list[float] = []
         self.decisions: list[int] = []
@@ -259,6 +273,8 @@ class EvalPolicy(TensorDictModuleBase):
         data = row.select(*keys).clone().unsqueeze(0)
         if self.caption_mode == "empty":
             data.set(self.caption_key, NonTensorData("", batch_size=[1]))
+        if self.device is not None:
+            data = data.to(self.device)
         with torch.no_grad():
             out = self.policy(data)
         chunk = out.get(self.chunk_key, None)
@@ -267,7 +283,7 @@ class EvalPolicy(TensorDictModuleBase):
                 f"the policy {type(self.policy).__name__} wrote nothing at {self.chunk_key!r}; pass chunk_key=<the "
                 "key of its action chunk [*B, H, A]>."
             )
-        chunk = chunk[0]
+        chunk = chunk[0].to(row.device or "cpu") if self.device is not None else chunk[0]
         if chunk.ndim == 1:
             chunk = chunk.unsqueeze(0)  # a single action: a chunk of one
         if self.caption_mode == "generate":
@@ -351,7 +367,9 @@ BACKENDS = ("serial", "parallel")
 class _EvalWorker:
     """Builds one evaluation worker env (picklable when ``make_base`` and ``evidence`` are)."""
 
-    def __init__(self, make_base, evidence, record: bool, workers: list | None, fault_guard: bool = True) -> None:
+    def __init__(self, make_base, evidence, record: bool, workers: list | None, fault_guard: bool = True,
+                 ensemble: tuple[int, float] | None = None) -> None:
+        self.ensemble = ensemble
         self.make_base = make_base
         self.evidence = evidence
         self.record = record
@@ -374,6 +392,11 @@ class _EvalWorker:
         if self.record:
             parts.append(StepRecorder())
         env = TransformedEnv(base, Compose(*parts, StepCounter(), RewardSum(), ChunkExecution()))
+        if self.ensemble is not None:
+            from talker_rl.transforms import TemporalEnsembling
+
+            chunk_size, coeff = self.ensemble
+            env.append_transform(TemporalEnsembling(chunk_size, coeff=coeff))
         if self.workers is not None:
             self.workers.append(env)
         return env
@@ -388,6 +411,7 @@ def make_eval_env(
     backend: Literal["serial", "parallel"] = "serial",
     mp_start_method: str = "forkserver",
     fault_guard: bool = True,
+    temporal_ensemble: tuple[int, float] | None = None,
 ):
     """A batched env of ``num_envs`` evaluation workers (see the module docstring).
 
@@ -412,6 +436,9 @@ def make_eval_env(
             fork server is not running yet).
         fault_guard (bool): wrap each base env in a :class:`SimFaultGuard`
             (the fault policy of the module docstring). Default ``True``.
+        temporal_ensemble (tuple, optional): ``(chunk_size, coeff)``: append a
+            :class:`~talker_rl.transforms.TemporalEnsembling` after the chunk
+            execution (the policy then writes its whole chunk at every step).
 
     Returns:
         ``(env, workers)``: the batched env and the list of the envs its
@@ -442,10 +469,11 @@ def make_eval_env(
             )
         if mp_start_method == "forkserver":
             multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))
-        return ParallelEnv(int(num_envs), _EvalWorker(make_base, evidence, False, None, fault_guard),
+        return ParallelEnv(int(num_envs), _EvalWorker(make_base, evidence, False, None, fault_guard, temporal_ensemble),
                            mp_start_method=mp_start_method), []
     workers: list = []
-    return SerialEnv(int(num_envs), _EvalWorker(make_base, evidence, record, workers, fault_guard)), workers
+    return SerialEnv(int(num_envs), _EvalWorker(make_base, evidence, record, workers, fault_guard,
+                                                    temporal_ensemble)), workers
 
 
 def _value(td: TensorDictBase, key, index):
@@ -518,6 +546,7 @@ def run_episodes(
             warmed = True
             # actions executed per decision: the (cut) chunk length
             per_decision = min(policy.execute or chunk.shape[-2], chunk.shape[-2]) if chunk.ndim > 1 else 1
+            per_decision = getattr(policy, "decision_steps", None) or per_decision
         tick = time.perf_counter()
         if wait_steps:
             # the chunk spec [N, H, A] carries the base env's action bounds

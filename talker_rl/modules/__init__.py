@@ -13,6 +13,9 @@
 * :class:`NumberEmbedding` -- value-aware offsets of number tokens (readable coordinates).
 * :class:`ToolCallingPolicy` -- policy-driven tool calls: the policy's call
   token decides per row whether the evidence tools run before it acts.
+* :func:`parse_tool_call`, :func:`format_tool_call`, :class:`ToolCallRecord`
+  -- the text schema ``<call>{"tool": "locate", "objects": [...]}</call>`` and
+  the env transform that carries each decision's parse flag to the reward.
 """
 from talker_rl.schema import (
     ATTENTION_MASK_KEY,
@@ -27,6 +30,13 @@ from talker_rl.schema import (
 from talker_rl.modules._numbers import NumberEmbedding, number_token_values
 from talker_rl.modules._policy import InContextVLA, default_backbone_config
 from talker_rl.modules._tool_calls import ToolCallingPolicy
+from talker_rl.modules._call_schema import (
+    CallTargetFromCaption,
+    ParsedCall,
+    ToolCallRecord,
+    format_tool_call,
+    parse_tool_call,
+)
 from talker_rl.modules._prompt import (
     IGNORE_INDEX,
     SCHEMES,
@@ -102,4 +112,9 @@ __all__ = [
     "NumberEmbedding",
     "number_token_values",
     "ToolCallingPolicy",
+    "ParsedCall",
+    "parse_tool_call",
+    "format_tool_call",
+    "ToolCallRecord",
+    "CallTargetFromCaption",
 ]

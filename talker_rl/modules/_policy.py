@@ -526,7 +526,9 @@ class InContextVLA(VLAWrapperBase):
         if images.ndim < 3:
             raise ValueError(f"image must be shaped [*B, 3, H, W], got {tuple(images.shape)}.")
         batch_shape = images.shape[:-3]
-        images = images.reshape(-1, *images.shape[-3:])
+        # inputs from a CPU env or buffer follow the policy's device (a no-op when they are there already)
+        device = self.action_queries.device
+        images = images.reshape(-1, *images.shape[-3:]).to(device, non_blocking=True)
         states = None
         if self.state_dim is not None:
             states = self._require(
@@ -537,7 +539,7 @@ class InContextVLA(VLAWrapperBase):
                     f"state must be shaped [*B, state_dim] = {[*batch_shape, self.state_dim]}, got "
                     f"{list(states.shape)}. Build the policy with the env's state size."
                 )
-            states = states.reshape(-1, self.state_dim).float()
+            states = states.reshape(-1, self.state_dim).float().to(device, non_blocking=True)
         return images, states, batch_shape
 
     def _instructions(self, tensordict, batch):
@@ -744,6 +746,7 @@ class InContextVLA(VLAWrapperBase):
                 "build the prompts on the same batch."
             )
         length = ids.shape[-1]
+        ids, mask, segments = (t.to(images.device, non_blocking=True) for t in (ids, mask, segments))
         outputs = self.sequence_outputs(
             tensordict,
             input_ids=ids.reshape(-1, length),

@@ -17,10 +17,17 @@ Format reward: a single call token always parses, so
 ``schema.TOOL_CALL_PARSED_KEY`` is ``True`` on every row and the format term
 of :class:`~talker_rl.transforms.SparseTaskReward` is the constant
 ``format_weight`` (cancelled by a group-relative advantage). The format
-term becomes non-trivial with a structured call schema that the policy
-writes as text, e.g. ``<call>{"tool": "locate", "objects": [...]}</call>``
-(several tools or arguments: tool names, object queries), where a call can
-name an unknown tool, an object not in the instruction or be malformed JSON.
+term becomes non-trivial with the text schema (``call_schema="text"``): the
+policy writes ``<call>{"tool": "locate", "objects": [...]}</call>`` or ``""``
+at ``schema.TOOL_CALL_TEXT_KEY`` in pass (a), parsed by
+:func:`~talker_rl.modules.parse_tool_call` against the instruction's object
+queries; a call that does not parse (malformed JSON, unknown tool, an object
+not in the instruction) abstains -- no tool runs, the row acts on ``""`` --
+and its parse flag is ``False``, so the episode loses the format term (with
+:class:`~talker_rl.modules.ToolCallRecord` in the env carrying the flag to
+the reward). A parsed call runs the whole evidence pipeline (it localises
+every object of the instruction, not only the ones named: the named objects
+are validated, not used to restrict the caption).
 """
 from __future__ import annotations
 
@@ -31,6 +38,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
+from talker_rl.modules._call_schema import CALL_TOOLS, parse_tool_call
 
 __all__ = ["ToolCallingPolicy"]
 
@@ -74,8 +82,10 @@ class ToolCallingPolicy(TensorDictModuleBase):
        and logits when the policy returns them), the caption the policy read
        at the policy's caption key (``""`` on the rows that did not call),
        the call logits, token and log-probability of pass 1
-       (``schema.TOOL_CALL_*_KEY``), ``schema.TOOL_CALL_PARSED_KEY`` (``True``,
-       bool ``[*B, 1]``: a single call token always parses) and the tool
+       (``schema.TOOL_CALL_*_KEY``), ``schema.TOOL_CALL_PARSED_KEY`` (bool
+       ``[*B, 1]``: ``True`` for a call token, which always parses; with text
+       calls ``False`` where a call did not parse), the call text (text
+       schema) and the tool
        invocations of the decision at ``schema.TOOL_CALL_COUNT_KEY`` (int64
        ``[*B]``, 1 where the tools ran: a policy call or a forced keyframe;
        the call token alone says whether the policy asked).
@@ -109,10 +119,19 @@ class ToolCallingPolicy(TensorDictModuleBase):
             caption. Defaults to ``schema.CAPTION_KEY``.
         parsed_key, count_key (NestedKey): outputs. Default
             ``schema.TOOL_CALL_PARSED_KEY`` and ``schema.TOOL_CALL_COUNT_KEY``.
+        call_schema (str): ``"token"`` (default: the policy's call head
+            decides) or ``"text"`` (the policy writes its call as text at
+            ``text_key``, parsed with :func:`~talker_rl.modules.parse_tool_call`;
+            see the module docstring).
+        text_key (NestedKey): the call text of ``call_schema="text"``.
+            Default ``schema.TOOL_CALL_TEXT_KEY``.
+        tools (sequence of str): the tool names a text call may use. Default ``("locate",)``.
 
     Raises:
         ValueError: when the policy reads no caption, has neither a call head
-            nor ``heuristic_gate=True``, or the evidence config carries
+            nor ``heuristic_gate=True`` (``call_schema="token"``), does not
+            list ``text_key`` in its ``out_keys`` (``call_schema="text"``), for
+            an unknown ``call_schema``, or when the evidence config carries
             captions over non-keyframes (``non_keyframe="carry"``: a
             stateless row cannot carry).
         TypeError: when ``evidence`` is neither a config nor a Transform.
@@ -147,6 +166,9 @@ class ToolCallingPolicy(TensorDictModuleBase):
         evidence_caption_key: NestedKey = schema.CAPTION_KEY,
         parsed_key: NestedKey = schema.TOOL_CALL_PARSED_KEY,
         count_key: NestedKey = schema.TOOL_CALL_COUNT_KEY,
+        call_schema: str = "token",
+        text_key: NestedKey = schema.TOOL_CALL_TEXT_KEY,
+        tools=CALL_TOOLS,
     ) -> None:
         super().__init__()
         keys = getattr(policy, "_tensor_keys", None)
@@ -156,8 +178,19 @@ class ToolCallingPolicy(TensorDictModuleBase):
                 f"policy {type(policy).__name__} reads no caption (caption_key=None): a tool call would have no "
                 "effect. Build it with a caption key (InContextVLA's default)."
             )
-        self.has_call_head = bool(getattr(policy, "tool_calls", False))
-        if not self.has_call_head and not heuristic_gate:
+        if call_schema not in ("token", "text"):
+            raise ValueError(f"call_schema must be 'token' or 'text', got {call_schema!r}.")
+        self.call_schema = call_schema
+        self.text_key = text_key
+        self.tools = tuple(tools)
+        if call_schema == "text" and text_key not in list(policy.out_keys):
+            raise ValueError(
+                f"call_schema='text' reads the call text the policy writes at {text_key!r}, but policy "
+                f"{type(policy).__name__} does not list it in its out_keys. Use a policy that writes its calls as "
+                "text, or call_schema='token' for a call head."
+            )
+        self.has_call_head = call_schema == "token" and bool(getattr(policy, "tool_calls", False))
+        if call_schema == "token" and not self.has_call_head and not heuristic_gate:
             raise ValueError(
                 f"policy {type(policy).__name__} has no call head and heuristic_gate=False: nothing would ever call "
                 "the tools. Build the policy with tool_calls=True or pass heuristic_gate=True."
@@ -191,10 +224,11 @@ class ToolCallingPolicy(TensorDictModuleBase):
         self.call_keys = (
             [keys.tool_call_logits, keys.tool_call, keys.tool_call_log_prob] if self.has_call_head else []
         )
-        self.action_keys = [k for k in policy.out_keys if k not in self.call_keys]
+        self.text_keys = [text_key] if call_schema == "text" else []
+        self.action_keys = [k for k in policy.out_keys if k not in self.call_keys and k not in self.text_keys]
         self.policy_in_keys = [k for k in policy.in_keys if k != caption_key]
         self.in_keys = self.policy_in_keys + ([keyframe_key] if self.heuristic_gate else [])
-        self.out_keys = [*self.action_keys, caption_key, *self.call_keys, parsed_key, count_key]
+        self.out_keys = [*self.action_keys, caption_key, *self.call_keys, *self.text_keys, parsed_key, count_key]
 
     @property
     def tensor_keys(self):
@@ -206,7 +240,30 @@ class ToolCallingPolicy(TensorDictModuleBase):
         """What a stored decision needs to recompute its log-probs: the policy's inputs (with the caption
         read), the action tokens and log-probs and the call token and log-prob."""
         keys = self.policy.tensor_keys
-        return [*self.policy_in_keys, self.caption_key, keys.action_tokens, keys.log_probs, *self.call_keys[1:]]
+        return [
+            *self.policy_in_keys, self.caption_key, keys.action_tokens, keys.log_probs, *self.call_keys[1:],
+            *self.text_keys,
+        ]
+
+    def _parse_texts(self, flat: TensorDictBase, first: TensorDictBase, batch: int):
+        """Parse the call text of every row against its instruction's objects: ``(texts, parsed calls)``."""
+        from talker_rl.tools import parse_instruction
+
+        texts = _strings(first.get(self.text_key))
+        instructions = _strings(flat.get(self.policy.tensor_keys.instruction))
+        if len(texts) != batch or len(instructions) != batch:
+            raise ValueError(
+                f"the policy wrote {len(texts)} call texts at {self.text_key!r} for {batch} rows (and the rows carry "
+                f"{len(instructions)} instructions); write one str per row, '' for no call."
+            )
+        parsed = []
+        for text, instruction in zip(texts, instructions):
+            try:
+                objects = parse_instruction(instruction)
+            except ValueError:
+                objects = []  # no object in the instruction: any named object fails to parse
+            parsed.append(parse_tool_call(text, tools=self.tools, objects=objects))
+        return texts, parsed
 
     def _policy_pass(self, rows: TensorDictBase, captions: list[str]) -> TensorDictBase:
         data = rows.select(*self.policy_in_keys, strict=False)
@@ -229,8 +286,13 @@ class ToolCallingPolicy(TensorDictModuleBase):
             flat = tensordict
         batch = flat.batch_size[0]
         first = self._policy_pass(flat, [""] * batch)
+        texts, format_ok = None, torch.ones(batch, dtype=torch.bool)
         if self.has_call_head:
             run = first.get(self.call_keys[1]).reshape(batch).bool()
+        elif self.call_schema == "text":
+            texts, calls = self._parse_texts(flat, first, batch)
+            run = torch.tensor([c.ok for c in calls], dtype=torch.bool)  # an unparsed call abstains
+            format_ok = torch.tensor([c.format_ok for c in calls], dtype=torch.bool)
         else:
             run = torch.zeros(batch, dtype=torch.bool)
         if self.heuristic_gate:
@@ -265,9 +327,11 @@ class ToolCallingPolicy(TensorDictModuleBase):
             for key in self.call_keys:
                 outputs[key] = first.get(key)
         device = run.device
-        outputs[self.parsed_key] = torch.ones(batch, 1, dtype=torch.bool, device=device)
+        outputs[self.parsed_key] = format_ok.reshape(batch, 1).to(device)
         outputs[self.count_key] = run.long()
         for key, value in outputs.items():
             tensordict.set(key, value.reshape(torch.Size(batch_shape) + value.shape[1:]))
         tensordict.set(self.caption_key, _nest(captions, batch_shape))
+        if texts is not None:
+            tensordict.set(self.text_key, _nest(texts, batch_shape))
         return tensordict

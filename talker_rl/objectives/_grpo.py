@@ -56,6 +56,16 @@ class GRPOLoss(LossModule):
     ``generated_mask`` ``[*B, *T]``; evidence tokens are never sampled, so
     they never enter.
 
+    Tool-call decisions (a :class:`~talker_rl.modules.ToolCallingPolicy`
+    over a policy with a call head): when the data carries the call token
+    ``tool_call`` ``[*B]``, it is one more token of the row, next to the
+    action tokens, in the ratio, the KL and every diagnostic. Its behaviour
+    log-prob is read at ``tool_call_log_prob``, the current one from the
+    2-way call logits the actor writes at ``tool_call_logits`` ``[*B, 2]``
+    (in the same forward as the action logits), the reference one at
+    ``ref_tool_call_log_prob`` or from the frozen copy; ``tool_call_mask``
+    ``[*B]`` (optional, default all true) says which rows' call enters.
+
     The reference policy is the actor's parameters when the loss is built
     (``create_target_params``: a frozen copy in ``target_actor_network_params``),
     i.e. the SFT checkpoint the GRPO run starts from, unless the data already
@@ -130,6 +140,11 @@ class GRPOLoss(LossModule):
             ref_log_prob: reference log-probs ``[*B, *T]`` (computed when absent).
             action_is_pad: chunk steps that were never executed ``[*B, H]`` (optional).
             generated_mask: tokens that enter the ratio ``[*B, *T]`` (optional).
+            tool_call: the sampled call token ``[*B]`` (optional: absent, no call term).
+            tool_call_log_prob: its behaviour log-prob ``[*B]`` (required with ``tool_call``).
+            tool_call_logits: the call logits the actor writes ``[*B, 2]``.
+            ref_tool_call_log_prob: its reference log-prob ``[*B]`` (computed when absent).
+            tool_call_mask: rows whose call enters the ratio ``[*B]`` (optional).
             group_reward_std, zero_variance_group: group diagnostics (optional).
         """
 
@@ -140,6 +155,11 @@ class GRPOLoss(LossModule):
         ref_log_prob: NestedKey = schema.REF_LOG_PROBS_KEY
         action_is_pad: NestedKey = schema.ACTION_IS_PAD_KEY
         generated_mask: NestedKey = schema.GENERATED_TOKEN_MASK_KEY
+        tool_call: NestedKey = schema.TOOL_CALL_KEY
+        tool_call_log_prob: NestedKey = schema.TOOL_CALL_LOG_PROB_KEY
+        tool_call_logits: NestedKey = schema.TOOL_CALL_LOGITS_KEY
+        ref_tool_call_log_prob: NestedKey = schema.REF_TOOL_CALL_LOG_PROB_KEY
+        tool_call_mask: NestedKey = schema.TOOL_CALL_MASK_KEY
         group_reward_std: NestedKey = schema.GROUP_REWARD_STD_KEY
         zero_variance_group: NestedKey = schema.ZERO_VARIANCE_GROUP_KEY
 
@@ -197,7 +217,10 @@ class GRPOLoss(LossModule):
             )
         return value
 
-    def _token_log_probs(self, tensordict: TensorDictBase, params: TensorDictParams, tokens: torch.Tensor):
+    def _token_log_probs(
+        self, tensordict: TensorDictBase, params: TensorDictParams, tokens: torch.Tensor, call: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Log-probs of the stored action tokens ``[*B, *T]`` and call tokens ``[*B]`` (or None) in one forward."""
         with params.to_module(self.actor_network):
             out = self.actor_network(tensordict.copy(), **self._actor_kwargs)
         logits = out.get(self.tensor_keys.action_logits, None)
@@ -211,7 +234,23 @@ class GRPOLoss(LossModule):
                 f"GRPOLoss: logits {tuple(logits.shape)} do not match the stored tokens {tuple(tokens.shape)} "
                 f"(expected logits [*tokens.shape, V])."
             )
-        return logits.log_softmax(-1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+        log_probs = logits.log_softmax(-1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+        if call is None:
+            return log_probs, None
+        call_logits = out.get(self.tensor_keys.tool_call_logits, None)
+        if call_logits is None:
+            raise KeyError(
+                f"GRPOLoss: the data carries call tokens at {self.tensor_keys.tool_call!r} but the actor wrote no "
+                f"call logits at {self.tensor_keys.tool_call_logits!r}. Use a policy with a call head "
+                "(InContextVLA(..., tool_calls=True), under TemperatureSampling), or loss.set_keys(tool_call_logits=...)."
+            )
+        if call_logits.shape != (*call.shape, 2):
+            raise ValueError(
+                f"GRPOLoss: call logits {tuple(call_logits.shape)} do not match the stored call tokens "
+                f"{tuple(call.shape)} (expected [*B, 2])."
+            )
+        call_log_probs = call_logits.log_softmax(-1).gather(-1, call.long().unsqueeze(-1)).squeeze(-1)
+        return log_probs, call_log_probs
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         advantage = self._get(tensordict, "advantage")
@@ -238,15 +277,41 @@ class GRPOLoss(LossModule):
         generated = tensordict.get(self.tensor_keys.generated_mask, None)
         if generated is not None:
             mask = mask & generated.to(torch.bool)
-        log_probs = self._token_log_probs(tensordict, self.actor_network_params, tokens)
+        call = tensordict.get(self.tensor_keys.tool_call, None)
+        if call is not None:
+            if tuple(call.shape) != tuple(batch_shape):
+                raise ValueError(
+                    f"GRPOLoss: call tokens {tuple(call.shape)} at {self.tensor_keys.tool_call!r} must be [*B] = "
+                    f"{list(batch_shape)} (one call decision per row)."
+                )
+            old_call = self._get(tensordict, "tool_call_log_prob")
+            call_mask = tensordict.get(self.tensor_keys.tool_call_mask, None)
+            call_mask = torch.ones_like(call, dtype=torch.bool) if call_mask is None else call_mask.to(torch.bool)
+            if old_call.shape != call.shape or call_mask.shape != call.shape:
+                raise ValueError(
+                    f"GRPOLoss: the call's behaviour log-probs {tuple(old_call.shape)} and mask {tuple(call_mask.shape)} "
+                    f"must have the call tokens' shape {tuple(call.shape)}."
+                )
+        log_probs, call_lp = self._token_log_probs(tensordict, self.actor_network_params, tokens, call)
         ref = tensordict.get(self.tensor_keys.ref_log_prob, None)
-        if ref is None and self.beta == 0.0:
-            ref = log_probs.detach()  # no anchor: skip the reference forward (its KL reads 0)
-        elif ref is None:
+        ref_call = None if call is None else tensordict.get(self.tensor_keys.ref_tool_call_log_prob, None)
+        if self.beta == 0.0:
+            # no anchor: skip the reference forward (its KL reads 0)
+            ref = log_probs.detach() if ref is None else ref
+            ref_call = None if call is None else (call_lp.detach() if ref_call is None else ref_call)
+        elif ref is None or (call is not None and ref_call is None):
             with torch.no_grad():
-                ref = self._token_log_probs(tensordict, self.target_actor_network_params, tokens)
+                ref_actions, ref_calls = self._token_log_probs(tensordict, self.target_actor_network_params, tokens, call)
+            ref = ref_actions if ref is None else ref
+            ref_call = ref_calls if ref_call is None else ref_call
         flat = (*batch_shape, token_shape.numel())
         lp, old, ref, mask = (t.reshape(flat) for t in (log_probs, old, ref, mask))
+        if call is not None:
+            # the call decision is one more token of the row (last column)
+            lp = torch.cat([lp, call_lp.unsqueeze(-1).to(lp.dtype)], -1)
+            old = torch.cat([old, old_call.unsqueeze(-1).to(old.dtype)], -1)
+            ref = torch.cat([ref, ref_call.unsqueeze(-1).to(ref.dtype)], -1)
+            mask = torch.cat([mask, call_mask.unsqueeze(-1).to(mask.device)], -1)
         loss_objective = grpo_objective(
             lp, old, None, advantage, mask, clip_epsilon=self.clip_epsilon, beta=0.0, reduction=self.reduction
         )

@@ -2,11 +2,14 @@
 
 :func:`make_group_env` builds the batched env: ``num_envs`` workers (a
 multiple of the group size ``M``) of ``TransformedEnv(base, Compose(*evidence,
-StepCounter(max_steps), ChunkExecution(execute), SparseTaskReward(...)))``:
-the evidence transforms (optional) run on every env step, one outer step is
-one policy decision whose chunk is executed open loop, the step counter ends
-the episode at ``max_steps`` env steps and the sparse reward (Eq. 5) is paid
-once, on the decision that ends the episode.
+StepCounter(max_steps), [ToolCallRecord()], SparseTaskReward(...),
+RewardSum(), ChunkExecution(execute)))``: the evidence transforms (optional)
+run on every env step, one outer step is one policy decision whose chunk is
+executed open loop, the step counter ends the episode at ``max_steps`` env
+steps and the sparse reward (Eq. 5) is paid once, on the env step that ends
+the episode, and so on the decision that ends it (read from the running sum
+``schema.EPISODE_REWARD_KEY``, which also holds when the episode ends inside
+a chunk).
 
 :func:`collect_groups` plays the groups in waves of ``num_envs // M``
 groups: before each wave, the ``M`` workers of group ``g`` are seeded with
@@ -48,12 +51,15 @@ verl's GRPO), and the ratio is 1 before the first update.
 """
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 from typing import Literal
 
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict.nn import InteractionType
+from tensordict.nn.probabilistic import interaction_type
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -80,6 +86,17 @@ class TemperatureSampling(VLAWrapperBase):
     ``("vla_action", "chunk")``; greedy otherwise; ``logits_only=True``
     (what :class:`~talker_rl.objectives.GRPOLoss` calls) writes the tempered
     logits. The parameters are the wrapped policy's (``self.model``).
+
+    A policy with a call head (``InContextVLA(tool_calls=True)``): its 2-way
+    call logits are divided by ``temperature`` too and written at the
+    policy's ``tool_call_logits`` key (in the same forward as the action
+    logits, also with ``logits_only=True``, which is what
+    :class:`~talker_rl.objectives.GRPOLoss` reads for the call token's
+    ratio); an acting pass then draws the call token (after the action
+    tokens; greedy outside ``RANDOM``) and writes it with its tempered
+    log-probability; :meth:`log_prob` recomputes a stored call's. The
+    wrapper keeps the policy's keys (caption, call keys), so a
+    :class:`~talker_rl.modules.ToolCallingPolicy` can wrap it.
 
     Args:
         policy (VLAWrapperBase): a policy with the ``"tokens"`` action head.
@@ -156,7 +173,14 @@ class TemperatureSampling(VLAWrapperBase):
         self.temperature = float(temperature)
         self.blank_captions = bool(blank_captions)
         self.caption_key = getattr(keys, "caption", None)
+        # the wrapped policy's keys (caption, call keys): a ToolCallingPolicy can wrap this module
+        self._tensor_keys = copy.copy(keys)
+        self.tool_calls = bool(getattr(policy, "tool_calls", False))
+        self._call_logits: torch.Tensor | None = None
+        self._update_keys()
         self.in_keys = list(policy.in_keys)
+        if self.tool_calls:
+            self.out_keys = [*self.out_keys, keys.tool_call_logits, keys.tool_call, keys.tool_call_log_prob]
 
     def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
         data = tensordict.copy()
@@ -164,13 +188,63 @@ class TemperatureSampling(VLAWrapperBase):
             data.set(self.caption_key, NonTensorData("", batch_size=data.batch_size))
         out = self.model(data, logits_only=True)
         logits = out.get(self.model.tensor_keys.action_logits)
+        if self.tool_calls:
+            call = out.get(self._tensor_keys.tool_call_logits)
+            self._call_logits = call / self.temperature if self.temperature != 1.0 else call
         return logits / self.temperature if self.temperature != 1.0 else logits
+
+    def forward(self, tensordict: TensorDictBase, *, logits_only: bool = False, **kwargs) -> TensorDictBase:
+        """Act (or, ``logits_only=True``, write the tempered logits); with a call head, also the tempered call.
+
+        The call token is drawn after the action tokens (sampled under
+        ``InteractionType.RANDOM``, greedy otherwise) from the call logits
+        divided by ``temperature``, its log-probability is that of the
+        tempered distribution.
+        """
+        self._call_logits = None
+        try:
+            out = super().forward(tensordict, logits_only=logits_only, **kwargs)
+            call_logits = self._call_logits
+        finally:
+            self._call_logits = None
+        if call_logits is None:
+            return out
+        keys = self._tensor_keys
+        out.set(keys.tool_call_logits, call_logits)
+        if logits_only or self.logits_only:
+            return out
+        log_probs = call_logits.float().log_softmax(-1)
+        if (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM:
+            token = torch.distributions.Categorical(logits=log_probs.detach()).sample()
+        else:
+            token = call_logits.detach().argmax(-1)
+        out.set(keys.tool_call, token)
+        out.set(keys.tool_call_log_prob, log_probs.gather(-1, token.unsqueeze(-1)).squeeze(-1))
+        return out
+
+    def log_prob(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+        """torchrl's ``log_prob`` of the stored action tokens, and of the stored call token (tempered)."""
+        self._call_logits = None
+        try:
+            out = super().log_prob(tensordict, **kwargs)
+            call_logits = self._call_logits
+        finally:
+            self._call_logits = None
+        token = tensordict.get(self._tensor_keys.tool_call, None)
+        if call_logits is not None and token is not None:
+            log_probs = call_logits.float().log_softmax(-1)
+            out.set(self._tensor_keys.tool_call_log_prob, log_probs.gather(-1, token.long().unsqueeze(-1)).squeeze(-1))
+        return out
 
 
 class _GroupWorker:
     """Builds one worker env of :func:`make_group_env` (picklable when ``make_base`` and ``evidence`` are)."""
 
-    def __init__(self, make_base, evidence, max_steps: int, execute, success_weight: float, format_weight: float):
+    def __init__(
+        self, make_base, evidence, max_steps: int, execute, success_weight: float, format_weight: float,
+        tool_calls: bool = False,
+    ):
+        self.tool_calls = bool(tool_calls)
         self.make_base = make_base
         self.evidence = evidence
         self.max_steps = int(max_steps)
@@ -179,18 +253,26 @@ class _GroupWorker:
         self.format_weight = float(format_weight)
 
     def __call__(self):
-        from torchrl.envs import Compose, StepCounter, TransformedEnv
+        from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
 
+        from talker_rl.modules import ToolCallRecord
         from talker_rl.transforms import ChunkExecution, SparseTaskReward
 
         parts = list(self.evidence()) if self.evidence is not None else []
+        if self.tool_calls:
+            parts.append(ToolCallRecord())  # the policy's parse flag, for the reward's format term
         return TransformedEnv(
             self.make_base(),
             Compose(
                 *parts,
                 StepCounter(max_steps=self.max_steps),
-                ChunkExecution(execute=self.execute),
+                # the reward runs on every env step, before the chunk: when an episode ends inside a chunk,
+                # MultiAction skips the outer step and every transform after it, and the outer step carries
+                # the observations of the last executed step but not its reward -- hence the running sum,
+                # an observation (torchrl's RewardSum), from which collect_groups reads each decision's reward
                 SparseTaskReward(success_weight=self.success_weight, format_weight=self.format_weight),
+                RewardSum(in_keys=[schema.REWARD_KEY], out_keys=[schema.EPISODE_REWARD_KEY]),
+                ChunkExecution(execute=self.execute),
             ),
         )
 
@@ -206,6 +288,7 @@ def make_group_env(
     format_weight: float = 0.1,
     backend: Literal["serial", "parallel"] = "serial",
     mp_start_method: str = "forkserver",
+    tool_calls: bool = False,
 ):
     """The batched env of the group rollouts (see the module docstring).
 
@@ -225,6 +308,11 @@ def make_group_env(
         backend (str): ``"serial"`` (:class:`~torchrl.envs.SerialEnv`) or
             ``"parallel"`` (:class:`~torchrl.envs.ParallelEnv`).
         mp_start_method (str): start method of the ``ParallelEnv`` workers.
+        tool_calls (bool): the policy runs the tools itself (a
+            :class:`~talker_rl.modules.ToolCallingPolicy`; pass no
+            ``evidence`` then): add a :class:`~talker_rl.modules.ToolCallRecord`
+            so that the reward's format term reads the policy's parse flags.
+            Default False.
 
     Returns:
         The batched env; close it with ``env.close()``.
@@ -246,7 +334,7 @@ def make_group_env(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
     if backend not in ("serial", "parallel"):
         raise ValueError(f"Unknown backend {backend!r}. Available: ['serial', 'parallel'].")
-    worker = _GroupWorker(make_base, evidence, max_steps, execute, success_weight, format_weight)
+    worker = _GroupWorker(make_base, evidence, max_steps, execute, success_weight, format_weight, tool_calls)
     if backend == "parallel":
         return ParallelEnv(int(num_envs), worker, mp_start_method=mp_start_method)
     return SerialEnv(int(num_envs), worker)
@@ -294,7 +382,10 @@ def collect_groups(
             :func:`make_group_env` (used when ``env`` is a factory).
         group_offset (int): id of the first group (ids ``group_offset + g``);
             the trajectory ids are ``group_id * group_size + m``.
-        keep_keys (sequence of NestedKey): extra keys kept on each decision row.
+        keep_keys (sequence of NestedKey): extra keys kept on each decision row
+            (besides the policy's ``in_keys`` and, for a
+            :class:`~talker_rl.modules.ToolCallingPolicy`, its ``replay_keys``:
+            the caption it read, the call token and its behaviour log-prob).
 
     Returns:
         ``(decisions, episodes)``. ``decisions`` ``[D]``, one row per
@@ -307,7 +398,10 @@ def collect_groups(
         ``episodes`` ``[len(seeds) * M]``, one row per episode, keys
         :data:`EPISODE_KEYS`: ``reward`` (float), ``success`` and
         ``format_ok`` (bool), ``decisions``, ``steps`` and ``tool_calls``
-        (the evidence transforms' calls over all tools, 0 without them).
+        (with a policy that writes ``schema.TOOL_CALL_COUNT_KEY`` -- a
+        :class:`~talker_rl.modules.ToolCallingPolicy` -- the sum of its
+        per-decision tool invocations; otherwise the evidence transforms'
+        calls over all tools, 0 without them).
 
     Raises:
         ValueError: for ``group_size < 2``, no seed, ``num_envs`` not a
@@ -351,6 +445,7 @@ def collect_groups(
         env = make_group_env(
             env, num_envs=group_size, max_steps=max_steps, evidence=evidence, execute=execute,
             success_weight=success_weight, format_weight=format_weight,
+            tool_calls=getattr(policy, "parsed_key", None) is not None,  # a ToolCallingPolicy writes parse flags
         )
     try:
         num_envs = int(env.batch_size[0])
@@ -374,6 +469,8 @@ def collect_groups(
                 trajectory = env.rollout(
                     int(max_steps), policy, tensordict=env.reset(), auto_reset=False,
                     break_when_any_done=False, break_when_all_done=True,
+                    # a policy on a GPU (train-grpo --device): observations to it, actions back to the env
+                    auto_cast_to_device=any(p.device.type != "cpu" for p in getattr(policy, "parameters", list)()),
                 )
             used = len(wave_seeds) * group_size
             first = wave * per_wave
@@ -413,10 +510,20 @@ def _split(trajectory, wave_seeds, group_size, first_group, policy, keep_keys):
     horizon = tokens.shape[-2]
     executed = (nxt.get("step_count") - trajectory.get("step_count")).reshape(n, length, 1)
     pad = torch.arange(horizon).expand(n, length, horizon) >= executed
-    reward = nxt.get(schema.REWARD_KEY).reshape(n, length, -1)[..., :1].float()
-    in_keys = [k for k in getattr(policy, "in_keys", []) if trajectory.get(k, None) is not None]
+    running = nxt.get(schema.EPISODE_REWARD_KEY, None)
+    if running is not None:
+        # each decision's reward: the growth of the episode's running reward over its env steps
+        running = running.reshape(n, length, -1)[..., :1].float()
+        reward = running - torch.cat([torch.zeros_like(running[:, :1]), running[:, :-1]], 1)
+    else:  # an env without the running sum: the outer steps' own rewards
+        reward = nxt.get(schema.REWARD_KEY).reshape(n, length, -1)[..., :1].float()
+    # a ToolCallingPolicy names what a stored decision needs (the caption it read, the call token and log-prob)
+    replay = getattr(policy, "replay_keys", ())
+    in_keys = [k for k in (*getattr(policy, "in_keys", []), *replay) if trajectory.get(k, None) is not None]
     selected = {tokens_key, log_probs_key, *in_keys, *keep_keys}
     rows, stats = [], {k: [] for k in EPISODE_KEYS}
+    # tools run by the policy's calls (written at each decision), else the env's evidence counters
+    calls = trajectory.get(getattr(policy, "count_key", schema.TOOL_CALL_COUNT_KEY), None)
     tool_calls = nxt.get(schema.TOOL_CALLS_KEY, None)
     format_ok = nxt.get(schema.FORMAT_OK_KEY, None)
     for j in range(n):
@@ -440,7 +547,10 @@ def _split(trajectory, wave_seeds, group_size, first_group, policy, keep_keys):
         stats["format_ok"].append(True if format_ok is None else bool(format_ok[j, end - 1].all()))
         stats["decisions"].append(end)
         stats["steps"].append(int(nxt.get("step_count")[j, end - 1]))
-        stats["tool_calls"].append(0 if tool_calls is None else int(tool_calls[j, end - 1].sum()))
+        if calls is not None:
+            stats["tool_calls"].append(int(calls[j, :end].sum()))
+        else:
+            stats["tool_calls"].append(0 if tool_calls is None else int(tool_calls[j, end - 1].sum()))
     dtypes = {"reward": torch.float32, "success": torch.bool, "format_ok": torch.bool}
     episodes = TensorDict(
         {k: torch.tensor(v, dtype=dtypes.get(k, torch.int64)) for k, v in stats.items()}, batch_size=[n]

@@ -72,6 +72,9 @@ def grpo_update(
     generator: torch.Generator | None = None,
     grad_clip: float = 1.0,
     advantage=None,
+    device: torch.device | str | None = None,
+    distributed=None,
+    ddp_module=None,
 ) -> dict[str, float]:
     """Advantages, then ``epochs`` passes of minibatch GRPO steps over the iteration's decisions.
 
@@ -86,6 +89,21 @@ def grpo_update(
         generator (torch.Generator, optional): the buffer sampler's generator.
         grad_clip (float): gradient-norm clipping (0: none). Default 1.0.
         advantage (GroupRelativeAdvantage, optional): default ``GroupRelativeAdvantage()``.
+        device (torch.device or str, optional): where each minibatch goes
+            (the loss's device; the buffer stays where the decisions are). Default: not moved.
+        distributed (DistributedContext, optional): under ``torchrun``
+            (:func:`talker_rl.distributed.init_distributed`): every rank holds
+            the same ``decisions`` (the iteration's, gathered) and the same
+            ``generator`` state, so all draw the same minibatches; each rank
+            computes the loss of its contiguous shard of every minibatch,
+            weighted by ``world_size * shard_rows / minibatch_rows`` (the
+            loss is a mean over rows: the all-reduced gradient is that of the
+            whole minibatch, exactly so when every row has a ratio token, as
+            every collected decision does). A rank whose shard is empty (a last minibatch
+            smaller than the world) joins the reduction with weight 0.
+        ddp_module (DistributedDataParallel): with ``distributed``, the
+            loss wrapped as ``DistributedDataParallel(LossForDDP(loss_module))``
+            (built once by the caller: its construction is collective).
 
     Returns:
         dict: the means of :data:`UPDATE_METRICS` over every minibatch, plus
@@ -93,7 +111,8 @@ def grpo_update(
 
     Raises:
         ValueError: for ``epochs < 1`` or ``batch_size < 1``, a non-finite
-            reward or a group of one trajectory.
+            reward or a group of one trajectory; ``distributed`` of several
+            ranks without ``ddp_module``.
 
     Examples:
         >>> import torch
@@ -116,6 +135,12 @@ def grpo_update(
 
     if int(epochs) < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}.")
+    sharded = distributed is not None and distributed.enabled
+    if sharded and ddp_module is None:
+        raise ValueError(
+            f"distributed has world size {distributed.world_size} but ddp_module is None: pass "
+            "ddp_module=DistributedDataParallel(LossForDDP(loss_module)) (talker_rl.distributed.LossForDDP)."
+        )
     advantage = GroupRelativeAdvantage() if advantage is None else advantage
     decisions = advantage(decisions)
     buffer = decision_buffer(decisions, batch_size=batch_size, generator=generator)
@@ -124,8 +149,20 @@ def grpo_update(
     steps = 0
     for _ in range(int(epochs)):
         for batch in buffer:
-            out = loss_module(batch)
+            weight = None
+            if sharded:
+                rows = int(batch.batch_size[0])
+                mine = torch.tensor_split(torch.arange(rows), distributed.world_size)[distributed.rank]
+                weight = distributed.world_size * mine.numel() / rows
+                if mine.numel() == 0:  # every rank must join the gradient all-reduce
+                    mine, weight = torch.arange(1), 0.0
+                batch = batch[mine]
+            if device is not None:
+                batch = batch.to(device, non_blocking=True)
+            out = (ddp_module if sharded else loss_module)(batch)
             total = out["loss_objective"] + out["loss_kl_to_ref"]
+            if weight is not None:
+                total = total * weight
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(params, float(grad_clip) if grad_clip > 0 else float("inf"))
@@ -136,5 +173,8 @@ def grpo_update(
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
     metrics = {k: sums[k] / max(steps, 1) for k in UPDATE_METRICS}
+    if sharded:  # the ranks' shard metrics, averaged (the same steps and gradient norm on every rank)
+        summed = distributed.all_reduce_sum(torch.tensor([metrics[k] for k in UPDATE_METRICS], dtype=torch.float64))
+        metrics = {k: float(v) / distributed.world_size for k, v in zip(UPDATE_METRICS, summed)}
     metrics["optim_steps"] = steps
     return metrics

@@ -21,6 +21,21 @@ Metrics (logged per episode through a TorchRL logger, step = episode index):
 The returned summary also gives ``bytes`` (the demo directory on disk, logs
 excluded) and ``bytes_per_step``.
 
+Workers: ``--collector local`` (the default, ``--workers 1``) plays the
+episodes one by one in this process. ``--collector multi --workers W``
+plays them in ``W`` worker processes on torchrl's ``MultiSyncCollector``,
+``--collector ray`` on ``RayCollector`` (one Ray actor per worker, on this
+machine or on the Ray cluster of ``--ray-address``; needs ``pip install
+talker_rl[distributed]``). Worker ``w`` plays the seeds ``seed + w``,
+``seed + w + W``, ...; the scripted expert runs inside each worker's env
+(:class:`~talker_rl.collectors.ExpertAction`), so every episode is the one
+the local path plays for its seed, whatever ``W`` (see
+:mod:`talker_rl.collectors`). Each episode is written once, as it completes.
+``--render-threads`` / ``--torch-threads`` cap llvmpipe's and torch's
+threads per worker. A worker that dies stops the run with an error naming
+the fix (run the same command again: it plays only the missing episodes),
+after ``--worker-restarts`` automatic restarts of the workers.
+
 Data safety: an existing ``--out`` is resumed (same ``--env`` and ``--seed``),
 never overwritten; a non-empty folder that is not a demo directory is
 refused; ``--overwrite`` moves the old folder aside to
@@ -79,6 +94,22 @@ class CollectConfig:
     """robosuite expert: the grasp starts within this distance (m) of the grasp point"""
     overwrite: bool = False
     """start over: move an existing --out aside to <out>.old-<timestamp> (default: resume it)"""
+    workers: int = 1
+    """worker envs playing the episodes (each episode is the same whatever the number)"""
+    collector: Literal["local", "multi", "ray"] = "local"
+    """local: in this process (1 worker); multi: one process per worker (torchrl MultiSyncCollector); ray: Ray actors (RayCollector)"""
+    device: str = "cpu"
+    """device of the collector policy: auto, cpu, cuda, cuda:N or mps (the scripted expert itself reads the simulator on the CPU)"""
+    render_threads: int = 1
+    """llvmpipe rendering threads per worker (LP_NUM_THREADS; 0: leave Mesa's default, one per core)"""
+    torch_threads: int = 1
+    """torch intra-op threads per worker (0: leave torch's default)"""
+    frames_per_worker: int = 16
+    """--collector multi/ray: env steps each worker plays per collector batch"""
+    worker_restarts: int = 0
+    """restart the workers this many times after one died (0: stop with an error; rerunning resumes)"""
+    ray_address: str = ""
+    """--collector ray: address of a running Ray cluster (auto or HOST:PORT; empty: start Ray on this machine)"""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -99,6 +130,32 @@ class CollectConfig:
                 f"--expert-yaw/--expert-grasp-steps/--expert-descend-tol drive the robosuite expert only, "
                 f"got env={self.env!r}; drop them for this env."
             )
+        if self.frames_per_worker < 1:
+            raise ValueError(f"frames_per_worker must be >= 1, got {self.frames_per_worker}.")
+        for name in ("render_threads", "torch_threads", "worker_restarts"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}.")
+        if self.collector not in ("local", "multi", "ray"):
+            raise ValueError(f"Unknown collector {self.collector!r}. Available: ['local', 'multi', 'ray'].")
+        if self.collector == "local" and self.workers > 1:
+            raise ValueError(
+                f"--collector local plays the episodes in this process (1 worker), got --workers {self.workers}; "
+                "pass --collector multi (worker processes) or --collector ray."
+            )
+        if self.ray_address and self.collector != "ray":
+            raise ValueError(f"--ray-address needs --collector ray, got --collector {self.collector}.")
+        if self.collector == "ray":
+            from talker_rl.collectors import check_ray
+
+            try:
+                check_ray()
+            except ImportError as error:
+                raise ValueError(str(error).replace("backend='ray'", "--collector ray")) from None
+        from talker_rl._device import resolve_device
+
+        resolve_device(self.device, argument="--device")
         if not self.out:
             self.out = str(Path("demos") / self.env.replace(":", "-").replace("/", "-"))
 
@@ -167,6 +224,9 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     Raises:
         ValueError: for an unknown env, or an ``--out`` holding demos of
             another env / seed or foreign files (see :func:`check_output`).
+        talker_rl.collectors.WorkerDiedError: a worker process died (``--collector
+            multi`` / ``ray``) and ``--worker-restarts`` are spent; the episodes
+            written before are kept, the same command plays the missing ones.
     """
     from tqdm.auto import tqdm
 
@@ -212,30 +272,42 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     todo = [i for i in range(config.episodes) if i not in done]
     start = time.perf_counter()
     videos = []
+
+    def store(index: int, trajectory) -> None:
+        record = writer.write_episode(index, trajectory)
+        if logger is not None:
+            logger.log_scalar("success", float(record.success), step=index)
+            logger.log_scalar("steps", float(record.steps), step=index)
+        if index < config.videos:
+            frames = torch.cat(
+                [
+                    trajectory.get(schema.IMAGE_KEY),
+                    trajectory.get(("next", *schema.IMAGE_KEY))[-1:],
+                ]
+            )
+            videos.append(str(write_video(frames, out / "videos" / f"ep_{index:06d}.mp4", scale=2)))
+
+    bar = tqdm(total=len(todo), desc=f"collect {config.env}", unit="episode", disable=not progress)
     try:
-        bar = tqdm(todo, desc=f"collect {config.env}", unit="episode", disable=not progress)
-        for index in bar:
-            env.set_seed(writer.episode_seed(index))
-            with torch.no_grad():
-                trajectory = env.rollout(
-                    env.max_episode_steps, policy=expert, break_when_any_done=True
-                )
-            record = writer.write_episode(index, trajectory)
-            if logger is not None:
-                logger.log_scalar("success", float(record.success), step=index)
-                logger.log_scalar("steps", float(record.steps), step=index)
-            if index < config.videos:
-                frames = torch.cat(
-                    [
-                        trajectory.get(schema.IMAGE_KEY),
-                        trajectory.get(("next", *schema.IMAGE_KEY))[-1:],
-                    ]
-                )
-                videos.append(str(write_video(frames, out / "videos" / f"ep_{index:06d}.mp4", scale=2)))
-            successes = [r.success for r in writer.records()]
-            bar.set_postfix(success=f"{sum(successes)}/{len(successes)}")
+        if config.collector == "local":
+            for index in todo:
+                env.set_seed(writer.episode_seed(index))
+                with torch.no_grad():
+                    trajectory = env.rollout(
+                        env.max_episode_steps, policy=expert, break_when_any_done=True
+                    )
+                store(index, trajectory)
+                successes = [r.success for r in writer.records()]
+                bar.set_postfix(success=f"{sum(successes)}/{len(successes)}")
+                bar.update(1)
+        else:
+            env.close()  # the workers build their own envs
+            if todo:
+                _collect_workers(config, env_kwargs, [writer.episode_seed(i) for i in todo], store, writer, bar)
     finally:
-        env.close()
+        bar.close()
+        if not env.is_closed:
+            env.close()
     writer.consolidate()
     records = [r for r in writer.records() if r.index < config.episodes]
     steps = sum(r.steps for r in records)
@@ -256,6 +328,34 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
         "bytes_per_step": size / max(steps, 1),
         "moved_aside": None if moved is None else str(moved),
     }
+
+
+def _collect_workers(config: CollectConfig, env_kwargs: dict, seeds: list[int], store, writer, bar) -> None:
+    """Play ``seeds`` on ``config.workers`` workers (:class:`~talker_rl.collectors.SeededCollector`), storing each."""
+    import functools
+
+    from talker_rl.collectors import SeededCollector
+    from talker_rl.envs import make_env
+
+    collector = SeededCollector(
+        functools.partial(make_env, config.env, **env_kwargs),
+        seeds,
+        workers=config.workers,
+        backend=config.collector,
+        expert=config.expert_options(),
+        render_threads=config.render_threads,
+        torch_threads=config.torch_threads,
+        device=config.device,
+        restarts=config.worker_restarts,
+        frames_per_worker=config.frames_per_worker,
+        ray_address=config.ray_address or None,
+    )
+    with collector:
+        for seed, trajectory in collector:
+            store(seed - config.seed, trajectory)
+            successes = [r.success for r in writer.records()]
+            bar.set_postfix(success=f"{sum(successes)}/{len(successes)}")
+            bar.update(1)
 
 
 def run(config: CollectConfig) -> dict:

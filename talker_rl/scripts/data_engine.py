@@ -58,6 +58,8 @@ class DataEngineConfig(EvidenceConfig):
     """optional JSON file for the summary"""
     overwrite: bool = False
     """move an existing --write-to folder / --out file aside to <path>.old-<timestamp> (default: refuse)"""
+    device: str = "auto"
+    """where the transformers models of --backend hf run: auto (CUDA when available, else CPU), cpu, cuda, cuda:N or mps (not recorded in annotation.json)"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -67,6 +69,9 @@ class DataEngineConfig(EvidenceConfig):
             raise ValueError(f"episodes must be >= 0 (0 = all), got {self.episodes}.")
         if self.examples < 0:
             raise ValueError(f"examples must be >= 0, got {self.examples}.")
+        from talker_rl._device import resolve_device
+
+        resolve_device(self.device, argument="--device")  # ValueError naming the fix: no such device here
 
     def evidence(self) -> EvidenceConfig:
         """The evidence configuration part of the arguments."""
@@ -130,6 +135,7 @@ def run(config: DataEngineConfig) -> dict:
     """
     import shutil
 
+    from talker_rl._device import resolve_device
     from talker_rl.data import annotate_demos, read_manifest
     from talker_rl.scripts._safety import atomic_write_text, move_aside
 
@@ -144,7 +150,8 @@ def run(config: DataEngineConfig) -> dict:
             shutil.rmtree(partial)
     try:
         summary = annotate_demos(
-            config.demos, partial, config.evidence(), episodes=config.episodes, examples=config.examples
+            config.demos, partial, config.evidence(), episodes=config.episodes, examples=config.examples,
+            device=resolve_device(config.device, argument="--device"),
         )
     except BaseException:
         if partial is not None:

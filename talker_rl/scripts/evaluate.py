@@ -5,7 +5,7 @@ Reads top to bottom: the arguments, then :func:`run`, which calls
 seeds ``seed + i``, ``--num-envs`` workers of a torchrl ``SerialEnv``
 (``--env-backend serial``) or ``ParallelEnv`` (``--env-backend parallel``, one
 process per worker) that give the same episodes for any number of workers and
-either backend, chunk execution through
+either backend, ``--device`` for the policy, chunk execution through
 :class:`~talker_rl.transforms.ChunkExecution`, evidence from the checkpoint's
 ``evidence.json``, warm-up excluded from the decision latency), writes
 ``<out>/results.json`` (per episode: ``success``, ``steps``, ``decisions``,
@@ -48,6 +48,8 @@ class EvalConfig:
     """no-op steps at the start of each episode (not counted in max_steps)"""
     replan_every: int = 0
     """env steps between policy decisions (0: execute the whole action chunk)"""
+    temporal_ensemble: float = -1.0
+    """ACT's temporal ensemble: decide every env step and execute the weighted mean of every chunk predicting it, weight exp(M * age); M >= 0 (ACT: 0.01); -1: off"""
     evidence: Literal["auto", "pipeline", "none"] = "auto"
     """auto: as recorded in the checkpoint; pipeline: force its evidence config; none: empty captions"""
     image_size: int = 0
@@ -56,6 +58,8 @@ class EvalConfig:
     """env workers playing the episodes in waves; results do not depend on it"""
     env_backend: Literal["serial", "parallel"] = "serial"
     """serial: the workers in one process (torchrl SerialEnv); parallel: one process each (ParallelEnv, forkserver)"""
+    device: str = "auto"
+    """device of the policy: auto (CUDA when available, else CPU), cpu, cuda, cuda:N or mps"""
     videos: int = 0
     """episodes per task (the first ones) saved as MP4 with evidence overlays"""
     video_scale: int = 3
@@ -74,6 +78,15 @@ class EvalConfig:
         for name in ("max_steps", "wait_steps", "replan_every", "image_size", "videos", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
+        if self.temporal_ensemble != -1.0 and not self.temporal_ensemble >= 0:
+            raise ValueError(
+                f"temporal_ensemble must be >= 0 (ACT's m, e.g. 0.01) or -1 (off), got {self.temporal_ensemble}."
+            )
+        if self.temporal_ensemble >= 0 and self.replan_every > 1:
+            raise ValueError(
+                f"--temporal-ensemble decides every env step, but --replan-every {self.replan_every} was given; "
+                "pass --replan-every 0 or 1 with it."
+            )
         if self.evidence not in ("auto", "pipeline", "none"):
             raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['auto', 'pipeline', 'none'].")
         if self.env_backend not in ("serial", "parallel"):
@@ -83,6 +96,9 @@ class EvalConfig:
                 f"videos={self.videos} needs --env-backend serial (the frames are recorded in the worker envs, which "
                 "ParallelEnv keeps in other processes); pass --videos 0 or --env-backend serial."
             )
+        from talker_rl._device import resolve_device
+
+        resolve_device(self.device, argument="--device")
 
 
 def run(config: EvalConfig) -> dict:
@@ -101,8 +117,11 @@ def run(config: EvalConfig) -> dict:
         run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir
         label = (config.env or "default").replace(":", "-").replace(",", "+")
         out = str(run_dir / f"eval-{label}-seed{config.seed}")
-    options = {k: v for k, v in asdict(config).items() if k not in ("policy", "out", "threads", "env_backend")}
-    results = evaluate(config.policy, out=out, progress=True, backend=config.env_backend, **options)
+    skip = ("policy", "out", "threads", "env_backend", "temporal_ensemble")
+    options = {k: v for k, v in asdict(config).items() if k not in skip}
+    ensemble = config.temporal_ensemble if config.temporal_ensemble >= 0 else None
+    results = evaluate(config.policy, out=out, progress=True, backend=config.env_backend, temporal_ensemble=ensemble,
+                       **options)
     summary = {k: v for k, v in results.items() if k != "episodes"}
     summary["results"] = str(Path(out) / "results.json")
     return summary

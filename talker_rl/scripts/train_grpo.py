@@ -20,6 +20,22 @@ Seeds: group ``g`` of iteration ``i`` starts from env seed
 ``1_000_000 * (seed + 1) + i * groups_per_iteration + g``; the held-out
 evaluation uses ``eval_seed + k``, ``k < eval_episodes`` (checked disjoint).
 
+Devices and torchrun: ``--device`` places the policy, the loss's frozen
+reference and the update minibatches (the envs stay on the CPU; the rollout
+moves observations to the policy and actions back). Under ``torchrun
+--nproc_per_node N`` (``--groups-per-iteration`` a multiple of ``N``),
+rank ``r`` collects the groups ``r * G/N .. (r + 1) * G/N - 1`` of each
+iteration (the same seeds and group ids as one process, split; each rank's
+token sampling is re-seeded per iteration from ``seed``, the iteration and
+the rank, so other tokens are sampled than in one process), the decisions of
+all ranks are gathered on every rank, and :func:`~talker_rl.rl.grpo_update`
+runs the same minibatches everywhere, each rank the loss of its shard, with
+DDP averaging the gradients (the gradient of the whole minibatch). Rank 0
+alone writes the logs, checkpoints and policy and runs ``--eval-episodes``.
+A run resumes with the same world size exactly; with another one it
+continues from the same weights, optimizer and minibatch generator, but the
+ranks then sample other tokens.
+
 The experiment of ``docs/results/grpo.json`` (Lift, from the SFT run
 ``talker-rl train-sft --demos <lift demos> --out runs/sft-lift ...``; not run
 here)::
@@ -66,12 +82,13 @@ Metrics (logged per iteration through a TorchRL logger under
     ``success_rate``: fraction of the iteration's sampled episodes that succeeded.
     ``mean_reward``: mean episode reward ``R`` (Eq. 5).
     ``tool_calls_per_episode``: mean evidence-tool calls per sampled episode
-    (all tools, from the evidence transforms' counters; 0 without evidence).
+    (all tools, from the evidence transforms' counters; 0 without evidence;
+    with ``--tool-calls``: the decisions at which the policy called the tools).
     ``mean_decisions``: mean decisions (policy calls) per episode.
     ``loss_objective``: clipped surrogate ``-min(r A, clip(r) A)`` (mean over
     the minibatches of the iteration).
     ``loss_kl_to_ref``: ``beta`` times the k3 KL to the ``--init`` policy.
-    ``clip_fraction``: fraction of action tokens whose ratio left ``[1 - eps, 1 + eps]``.
+    ``clip_fraction``: fraction of action (and, with ``--tool-calls``, call) tokens whose ratio left ``[1 - eps, 1 + eps]``.
     ``kl_to_ref``: the k3 KL estimate to the reference (not scaled).
     ``ess``: normalised effective sample size of the per-decision importance weights.
     ``group_reward_std``: mean within-group reward standard deviation.
@@ -101,7 +118,7 @@ _CONFIG = "train_config.json"
 # Arguments that may change between an interrupted run and its resumption.
 _RESUMABLE = {
     "iterations", "resume", "logger", "checkpoint_every", "keep_checkpoints", "threads", "eval_episodes",
-    "eval_seed", "env_backend", "num_envs",
+    "eval_seed", "env_backend", "num_envs", "device",
 }
 _SEED_STRIDE = 1_000_000
 
@@ -165,6 +182,8 @@ class TrainGRPOConfig:
     """alpha_f: reward when every tool call of the episode parsed (Eq. 5)"""
     evidence: Literal["auto", "none"] = "auto"
     """auto: the evidence of the checkpoint's record (In-Context: the tool pipeline; BC: empty captions); none: empty"""
+    tool_calls: bool = False
+    """the policy's call head decides at every decision whether the record's tools run (an --init from `train-sft --call-coef`); the call token enters the GRPO ratio and KL, tool calls per episode count the policy's calls"""
     image_size: int = 0
     """rendered image size (0: the checkpoint's training size)"""
     checkpoint_every: int = 1
@@ -177,6 +196,8 @@ class TrainGRPOConfig:
     """TorchRL logger (written under <out>/logs; tensorboard / wandb need their extras, wandb runs offline)"""
     threads: int = 0
     """torch intra-op threads (0: leave torch's default)"""
+    device: str = "auto"
+    """auto (CUDA when available, else CPU), cpu, cuda, cuda:N or mps: the policy, its frozen KL reference and the update batches (the envs stay on the CPU; observations and actions are moved)"""
     eval_episodes: int = 0
     """held-out greedy episodes for the --init and the trained policy at the end (0: no evaluation)"""
     eval_seed: int = 10000
@@ -220,6 +241,14 @@ class TrainGRPOConfig:
             )
         if self.evidence not in ("auto", "none"):
             raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['auto', 'none'].")
+        if self.tool_calls and self.evidence == "none":
+            raise ValueError(
+                "--tool-calls runs the checkpoint's evidence tools when the policy calls them, but --evidence none "
+                "removes them; pass --evidence auto."
+            )
+        from talker_rl._device import resolve_device
+
+        resolve_device(self.device, argument="--device")  # ValueError naming the fix: no such device here
         first = train_seeds(self.seed, 0, 1)[0]
         last = first + self.iterations * self.groups_per_iteration
         if self.eval_episodes and self.eval_seed < last and first < self.eval_seed + self.eval_episodes:
@@ -293,6 +322,53 @@ def _held_out(checkpoint, config: TrainGRPOConfig, env_name: str, execute: int, 
     }
 
 
+def _held_out_calls(checkpoint, config: TrainGRPOConfig, env_name: str, execute: int, progress: bool, *, calls: dict,
+                    size, max_steps: int) -> dict:
+    """Greedy held-out episodes of a tool-calling policy (``--tool-calls``): its own calls run the tools.
+
+    :func:`talker_rl.evaluation.evaluate` runs the evidence in the env (heuristic keyframes), not the policy's
+    calls, so the comparison of ``--tool-calls`` runs plays the seeds here: worker ``i`` of a wave gets seed
+    ``eval_seed + k`` (``set_seed(static_seed=True)``, as evaluation seeds each worker), the policy acts greedily
+    through a :class:`~talker_rl.modules.ToolCallingPolicy`, the tool calls are the policy's.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from tqdm.auto import tqdm
+
+    from talker_rl import schema
+    from talker_rl.modules import ToolCallingPolicy
+    from talker_rl.rl import make_group_env
+
+    policy = _load_init(str(checkpoint))["policy"].eval()
+    caller = ToolCallingPolicy(policy, calls)
+    workers = max(1, min(config.num_envs or config.group_size, config.eval_episodes))
+    env = make_group_env(_BaseEnv(env_name, size, max_steps), num_envs=workers, max_steps=max_steps, execute=execute,
+                         success_weight=config.success_weight, format_weight=config.format_weight,
+                         backend=config.env_backend, tool_calls=True)
+    seeds = [config.eval_seed + k for k in range(config.eval_episodes)]
+    successes, tool_calls = [], []
+    try:
+        for first in tqdm(range(0, len(seeds), workers), desc="held-out", disable=not progress):
+            wave = seeds[first:first + workers]
+            if env.is_closed:
+                env.start()
+            for i in range(workers):  # extra workers of the last wave replay a seed; dropped
+                (env if workers == 1 else env[i:i + 1]).set_seed(wave[i % len(wave)], static_seed=True)
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                rollout = env.rollout(max_steps, caller, tensordict=env.reset(), auto_reset=False,
+                                      break_when_any_done=False, break_when_all_done=True)
+            done = rollout.get(("next", schema.DONE_KEY)).reshape(workers, rollout.shape[1], -1).any(-1)
+            success = rollout.get(("next", schema.SUCCESS_KEY)).reshape(workers, rollout.shape[1], -1).any(-1)
+            count = rollout.get(schema.TOOL_CALL_COUNT_KEY).reshape(workers, rollout.shape[1])
+            for i in range(len(wave)):
+                end = int(done[i].nonzero()[0]) + 1 if bool(done[i].any()) else rollout.shape[1]
+                successes.append(bool(success[i, :end].any()))
+                tool_calls.append(int(count[i, :end].sum()))
+    finally:
+        if not env.is_closed:
+            env.close()
+    return {"success_rate": sum(successes) / len(successes), "tool_calls_per_episode": sum(tool_calls) / len(tool_calls)}
+
+
 def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
     """Train (or continue training) with GRPO and save the policy under ``config.out``; return a summary.
 
@@ -309,18 +385,58 @@ def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
             checkpoint is a Gen-CoT policy or does not fit the env, or a
             reward is not finite.
     """
+    from talker_rl.distributed import init_distributed
+
+    ctx = init_distributed(config.device)  # joins the torchrun process group when launched by torchrun
+    try:
+        return _run(config, ctx, progress=progress)
+    finally:
+        ctx.close()
+
+
+def _rank_seed(seed: int, iteration: int, rank: int) -> int:
+    """The torch seed of rank ``rank``'s token sampling in iteration ``iteration`` under torchrun.
+
+    Re-seeding every iteration makes a resumed run (same world size) sample
+    the same tokens without saving each rank's RNG state.
+
+    Examples:
+        >>> _rank_seed(0, 2, 1) != _rank_seed(0, 2, 0) != _rank_seed(0, 3, 0)
+        True
+    """
+    return ((int(seed) + 1) * 1_000_003 + int(iteration)) * 4_099 + int(rank)
+
+
+def _gather(data, ctx):
+    """Every rank's ``data`` ``[N_r]`` concatenated in rank order, on every rank (CPU)."""
+    parts = [None] * ctx.world_size
+    torch.distributed.all_gather_object(parts, data.cpu())
+    return torch.cat(parts)
+
+
+def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
+    """The body of :func:`run` on this rank of ``ctx`` (a :class:`~talker_rl.distributed.DistributedContext`)."""
     from tqdm.auto import tqdm
 
     from talker_rl.data import build_evidence
+    from talker_rl.distributed import LossForDDP
     from talker_rl.envs import make_env
     from talker_rl.evaluation import checkpoint_rotation, latest_checkpoint, save_curves, save_policy, training_checkpoint
     from talker_rl.evaluation._evaluate import _check_compatible, caption_mode
     from talker_rl.objectives import GRPOLoss
+    from talker_rl.modules import ToolCallingPolicy
     from talker_rl.rl import TemperatureSampling, collect_groups, grpo_update, make_group_env
 
     start_time = time.perf_counter()
     if config.threads:
         torch.set_num_threads(config.threads)
+    if config.groups_per_iteration % ctx.world_size:
+        raise ValueError(
+            f"--groups-per-iteration {config.groups_per_iteration} must be a multiple of the world size "
+            f"{ctx.world_size} (each rank collects whole groups); pass e.g. --groups-per-iteration "
+            f"{(config.groups_per_iteration // ctx.world_size + 1) * ctx.world_size}."
+        )
+    device = ctx.device
     loaded = _load_init(config.init)  # FileNotFoundError / ValueError before anything is written
     mode = caption_mode(loaded["kind"], config.evidence, loaded.get("evidence"), path=loaded["path"])
     if mode == "generate":
@@ -347,11 +463,13 @@ def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
     finally:
         probe.close()
     out = Path(config.out)
-    if not config.resume and out.exists():
-        shutil.rmtree(out / "checkpoints", ignore_errors=True)
-        shutil.rmtree(out / "logs", ignore_errors=True)
-        (out / _CONFIG).unlink(missing_ok=True)
-    _check_resumable(out, config)
+    if ctx.is_main:  # rank 0 alone writes
+        if not config.resume and out.exists():
+            shutil.rmtree(out / "checkpoints", ignore_errors=True)
+            shutil.rmtree(out / "logs", ignore_errors=True)
+            (out / _CONFIG).unlink(missing_ok=True)
+        _check_resumable(out, config)
+    ctx.barrier()
     evidence = None
     if mode == "pipeline":
         recorded = loaded["evidence"]
@@ -360,8 +478,18 @@ def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
     record = {k: (loaded["record"] or {}).get(k) for k in ("kind", "evidence", "env", "image_size", "demos")}
     record["kind"] = record["kind"] or "bc"
     record["env"] = record["env"] or env_name
+    calls = None  # the record's evidence, run by the policy's calls (--tool-calls) instead of the env
+    if config.tool_calls:
+        if mode != "pipeline" or not getattr(policy, "tool_calls", False):
+            raise ValueError(
+                f"--tool-calls needs an In-Context policy with a tool-call head and an evidence record; "
+                f"{loaded['path']!r} has {'no call head' if not getattr(policy, 'tool_calls', False) else 'no evidence'}"
+                ". Train it with `talker-rl train-sft --call-coef 0.5` on annotated demos."
+            )
+        calls, evidence = recorded, None
 
     torch.manual_seed(config.seed)
+    policy.to(device)  # before the loss: its frozen reference copy is made on the same device
     actor = TemperatureSampling(policy, temperature=config.temperature, blank_captions=mode == "empty")
     loss_fn = GRPOLoss(actor, clip_epsilon=config.clip_epsilon, beta=config.beta)  # reference: the --init weights
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -371,34 +499,49 @@ def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
     env = make_group_env(
         _BaseEnv(env_name, size, max_steps), num_envs=config.num_envs or config.group_size, max_steps=max_steps,
         evidence=evidence, execute=execute, success_weight=config.success_weight,
-        format_weight=config.format_weight, backend=config.env_backend,
+        format_weight=config.format_weight, backend=config.env_backend, tool_calls=config.tool_calls,
     )
-    logger = _make_logger(config.logger, out)
+    # --tool-calls: the policy calls the tools itself; the loss recomputes its stored decisions with `actor`
+    rollout_policy = actor if calls is None else ToolCallingPolicy(actor, calls)
+    logger = _make_logger(config.logger, out) if ctx.is_main else None
     policy.eval()  # no dropout: the sampled episodes and the loss's ratio see the same network
     env.start()  # before the RNG states are restored, as in an uninterrupted run
     start = 0
     checkpoint = latest_checkpoint(out) if config.resume else None
     if checkpoint is not None:
-        saver.load(checkpoint)  # last: restores the RNG states the next iteration draws from
+        saver.load(checkpoint, map_location=device)  # last: restores the RNG states the next iteration draws from
         start = int(saver.manifest(checkpoint)["metadata"]["step"])
     elif logger is not None:
         logger.log_hparams(asdict(config))
 
     history: list[dict] = []
     metrics: dict[str, float] = {}
+    ddp = None
+    if ctx.enabled:  # after the resume: DDP broadcasts rank 0's weights
+        ddp = torch.nn.parallel.DistributedDataParallel(
+            LossForDDP(loss_fn), device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True, broadcast_buffers=False,
+        )
+    share = config.groups_per_iteration // ctx.world_size
     bar = tqdm(range(start, config.iterations), initial=start, total=config.iterations, desc="train-grpo",
-               unit="iter", disable=not progress)
+               unit="iter", disable=not progress or not ctx.is_main)
     try:
         for iteration in bar:
+            seeds = train_seeds(config.seed, iteration, config.groups_per_iteration)
+            if ctx.enabled:  # this rank's groups: disjoint seeds, its own token-sampling stream
+                torch.manual_seed(_rank_seed(config.seed, iteration, ctx.rank))
+                seeds = seeds[ctx.rank * share:(ctx.rank + 1) * share]
             # sampled under InteractionType.RANDOM inside collect_groups
             decisions, episodes = collect_groups(
-                actor, env, seeds=train_seeds(config.seed, iteration, config.groups_per_iteration),
+                rollout_policy, env, seeds=seeds,
                 group_size=config.group_size, max_steps=max_steps,
-                group_offset=iteration * config.groups_per_iteration,
+                group_offset=iteration * config.groups_per_iteration + ctx.rank * share,
             )
+            if ctx.enabled:  # every rank updates on the whole iteration (its shard of each minibatch)
+                decisions, episodes = _gather(decisions, ctx), _gather(episodes, ctx)
             update = grpo_update(
                 loss_fn, optimizer, decisions, epochs=config.epochs, batch_size=config.batch_size,
-                generator=sampler, grad_clip=config.grad_clip,
+                generator=sampler, grad_clip=config.grad_clip, device=device, distributed=ctx, ddp_module=ddp,
             )
             done = iteration + 1
             metrics = {**_episode_metrics(episodes), **update}
@@ -409,20 +552,25 @@ def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
             bar.set_postfix(success=f"{metrics['success_rate']:.2f}", reward=f"{metrics['mean_reward']:.3f}",
                             kl=f"{metrics['kl_to_ref']:.4f}")
             if done % config.checkpoint_every == 0 or done == config.iterations:
-                checkpoint = rotation.save(saver, step=done, metadata={"step": done})
+                if ctx.is_main:
+                    checkpoint = rotation.save(saver, step=done, metadata={"step": done, "world_size": ctx.world_size})
+                ctx.barrier()  # no rank runs ahead of a checkpoint being written
     finally:
         bar.close()
         if not env.is_closed:
             env.close()
     final = out / "policy"
-    if final.exists():
-        shutil.rmtree(final)
-    save_policy(policy, final, record)
+    if ctx.is_main:
+        if final.exists():
+            shutil.rmtree(final)
+        save_policy(policy, final, record)
     curves = save_curves(out / "logs") if logger is not None and config.logger == "csv" else None
     held_out = None
-    if config.eval_episodes:
-        sft = _held_out(config.init, config, env_name, execute, progress)
-        grpo = _held_out(final, config, env_name, execute, progress)
+    if config.eval_episodes and ctx.is_main:
+        evaluate_ = _held_out if calls is None else functools.partial(_held_out_calls, calls=calls, size=size,
+                                                                      max_steps=max_steps)
+        sft = evaluate_(config.init, config, env_name, execute, progress)
+        grpo = evaluate_(final, config, env_name, execute, progress)
         held_out = {
             "task": env_name,
             "episodes": config.eval_episodes,
@@ -441,6 +589,9 @@ def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
         "eval": held_out,
         "curves": None if curves is None else str(curves),
         "seconds": time.perf_counter() - start_time,
+        "rank": ctx.rank,
+        "world_size": ctx.world_size,
+        "device": str(device),
     }
 
 

@@ -45,6 +45,22 @@ one, with a warning (:func:`talker_rl.evaluation.load_latest_intact`). On
 resume, the CSV metrics logged after the checkpoint's step are dropped, so
 the curves hold each step once.
 
+Devices and torchrun (``docs/scale_out.md``): ``--device`` places the policy,
+the loss and the batches; ``--precision`` autocasts the forward (bf16 / fp16,
+fp16 with a gradient scaler). ``--batch-size`` is the global batch of an
+optimizer step: under ``torchrun --nproc_per_node N`` every rank draws the
+same batch indices and trains on its disjoint ``1/N`` shard
+(:meth:`~talker_rl.data.SFTDataset.shard`) in a
+:class:`~torch.nn.parallel.DistributedDataParallel`, split into
+``--grad-accum-steps`` micro-batches (``no_sync`` but on the last); each
+loss term is weighted by its micro-batch's share of the global supervised
+tokens (:func:`talker_rl.distributed.token_weights`), so the gradient is the
+whole batch's whatever the world size and the accumulation, up to the order
+of the float sums. Rank 0 alone writes (config, logs, checkpoints, policy);
+the sampler state is the same on every rank, so a run resumes with another
+world size, ``--grad-accum-steps`` or ``--device`` (``--prefetch 1`` is
+refused under torchrun).
+
 Data safety: ``--no-resume`` on an ``--out`` that holds a run (a checkpoint,
 ``policy/`` or logs) is refused; ``--overwrite`` moves the old run aside to
 ``<out>.old-<timestamp>`` (nothing is deleted) and starts over. The run
@@ -75,7 +91,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
@@ -89,7 +105,9 @@ __all__ = ["TrainSFTConfig", "run", "add_arguments", "latest_checkpoint"]
 
 _CONFIG = "train_config.json"
 # Arguments that may change between an interrupted run and its resumption.
-_RESUMABLE = {"steps", "resume", "overwrite", "logger", "log_every", "checkpoint_every", "keep_checkpoints", "threads"}
+# device and grad_accum_steps change where and in how many pieces a step runs, not its batch (see "Devices").
+_RESUMABLE = {"steps", "resume", "overwrite", "logger", "log_every", "checkpoint_every", "keep_checkpoints", "threads",
+              "device", "grad_accum_steps"}
 # Compared as resolved paths (a run folder that was moved, or a relative path given from elsewhere).
 _PATH_ARGS = ("demos", "backbone")
 
@@ -113,7 +131,13 @@ class TrainSFTConfig:
     steps: int = 2000
     """optimizer steps in total (a resumed run continues up to this number)"""
     batch_size: int = 32
-    """samples per step, drawn uniformly with replacement from every demo step"""
+    """samples per optimizer step, drawn uniformly with replacement from every demo step (global: split over the torchrun ranks and the --grad-accum-steps micro-batches)"""
+    grad_accum_steps: int = 1
+    """micro-batches per optimizer step (gradient accumulation): each forward sees batch_size / (world_size * grad_accum_steps) samples"""
+    device: str = "auto"
+    """auto (CUDA when available, else CPU), cpu, cuda, cuda:N or mps; under torchrun each rank uses cuda:LOCAL_RANK"""
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    """autocast of the forward: auto (bf16 on a CUDA GPU that has it, else fp32), fp32, bf16, fp16 (CUDA, with a gradient scaler)"""
     lr: float = 3e-4
     """peak AdamW learning rate"""
     warmup_steps: int = 50
@@ -124,6 +148,8 @@ class TrainSFTConfig:
     """gradient-norm clipping threshold (0: no clipping)"""
     text_coef: float = 1.0
     """weight of loss_text (schemes inject-supervise-text and generate)"""
+    call_coef: float = 0.0
+    """weight of loss_call: build the policy with a tool-call head and train it to call where the demo step's stored caption is non-empty (the tools ran there; annotated demos, non_keyframe=empty); 0: no call head"""
     seed: int = 0
     """seed of the initial weights and of the batch sampler"""
     chunk_size: int = 8
@@ -199,6 +225,14 @@ class TrainSFTConfig:
                 f"lr must be > 0 and grad_clip, weight_decay, text_coef >= 0, got lr={self.lr}, "
                 f"grad_clip={self.grad_clip}, weight_decay={self.weight_decay}, text_coef={self.text_coef}."
             )
+        if not self.call_coef >= 0:
+            raise ValueError(f"call_coef must be >= 0 (0: no call head), got {self.call_coef}.")
+        if self.call_coef > 0 and (self.evidence != "demos" or self.scheme == "generate"):
+            raise ValueError(
+                f"--call-coef {self.call_coef} trains the tool-call head on the demos' captions (call where a "
+                f"caption is stored), which needs --evidence demos and an injecting scheme, got --evidence "
+                f"{self.evidence} --scheme {self.scheme}; use --scheme inject-action-only or inject-supervise-text."
+            )
         if self.scheme != "inject-action-only" and self.evidence == "none":
             raise ValueError(
                 f"scheme={self.scheme!r} supervises the evidence text but --evidence none blanks every caption; "
@@ -224,6 +258,20 @@ class TrainSFTConfig:
             raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}.")
         if self.action_high <= self.action_low:
             raise ValueError(f"action_high ({self.action_high}) must be > action_low ({self.action_low}).")
+        if self.grad_accum_steps < 1:
+            raise ValueError(f"grad_accum_steps must be >= 1, got {self.grad_accum_steps}.")
+        if self.batch_size % self.grad_accum_steps:
+            raise ValueError(
+                f"batch_size={self.batch_size} is not a multiple of grad_accum_steps={self.grad_accum_steps} (the "
+                "micro-batches must have equal sizes): pass a --batch-size that is a multiple of --grad-accum-steps."
+            )
+        from talker_rl._device import autocast_dtype, resolve_device
+
+        device = resolve_device(self.device, argument="--device")  # ValueError naming the fix: no such device here
+        try:
+            autocast_dtype(device, self.precision)
+        except ValueError as error:
+            raise ValueError(f"--precision {self.precision} on --device {self.device}: {error}") from None
         if not self.out:
             name = Path(self.demos).resolve().name
             self.out = str(Path("runs") / f"sft-{name}-{self.scheme}-seed{self.seed}")
@@ -288,6 +336,7 @@ def _build_policy(config: TrainSFTConfig, facts: dict):
         num_heads=config.num_heads,
         image_patch_size=config.image_patch_size,
         image_grid_size=config.image_grid_size,
+        tool_calls=config.call_coef > 0,
     )
 
 
@@ -334,7 +383,9 @@ def _check_resumable(out: Path, config: TrainSFTConfig) -> None:
         raise ValueError(
             f"{path} is corrupt ({error}); pass --overwrite to move the run aside and start over."
         ) from error
-    previous, current = _normalised(stored), _normalised(asdict(config))
+    # a run stored before an argument existed ran with its default (e.g. --precision auto)
+    defaults = {f.name: f.default for f in fields(TrainSFTConfig) if f.default is not MISSING}
+    previous, current = _normalised({**defaults, **stored}), _normalised(asdict(config))
     changed = sorted(k for k in current if previous.get(k) != current[k])
     if changed:
         raise ValueError(
@@ -404,13 +455,29 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
             ``out`` is corrupt, the demos have no captions under ``--evidence
             demos``, or a text scheme is combined with ``--evidence none``.
     """
+    from talker_rl.distributed import init_distributed
+
+    ctx = init_distributed(config.device)  # joins the torchrun process group when launched by torchrun
+    try:
+        return _run(config, ctx, progress=progress, progress_position=progress_position)
+    finally:
+        ctx.close()
+
+
+def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int) -> dict:
+    """The body of :func:`run` on this rank of ``ctx`` (a :class:`~talker_rl.distributed.DistributedContext`)."""
+    from contextlib import nullcontext
+
     from tqdm.auto import tqdm
 
+    from talker_rl._device import autocast_dtype
     from talker_rl.data import RandomShift, make_sft_buffer, read_annotation, teacher_forced_accuracy
+    from talker_rl.distributed import LossForDDP, token_counts, token_weights
     from talker_rl.evaluation import checkpoint_rotation, save_curves, save_policy, training_checkpoint
     from talker_rl.evaluation._checkpoint import load_latest_intact, write_checkpoint_digest
     from talker_rl.scripts._safety import move_aside
-    from talker_rl.modules import PromptTransform
+    from talker_rl import schema
+    from talker_rl.modules import CallTargetFromCaption, PromptTransform
     from talker_rl.objectives import MaskedBCLoss
 
     start_time = time.perf_counter()
@@ -427,12 +494,26 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
     facts = _demo_facts(config.demos)  # raises FileNotFoundError for a missing demo directory
     if not config.overwrite:
         _check_resumable(out, config)
+    pieces = ctx.world_size * config.grad_accum_steps
+    if config.batch_size % pieces:
+        raise ValueError(
+            f"--batch-size {config.batch_size} is the global batch of a step: it must be a multiple of world size "
+            f"{ctx.world_size} x --grad-accum-steps {config.grad_accum_steps} = {pieces}; pass e.g. --batch-size "
+            f"{(config.batch_size // pieces + 1) * pieces}."
+        )
+    if ctx.enabled and config.prefetch:
+        raise ValueError(
+            f"--prefetch {config.prefetch} under torchrun (world size {ctx.world_size}): the prefetch thread samples "
+            "whole batches, not a rank's shard; pass --prefetch 0."
+        )
+    dtype = autocast_dtype(ctx.device, config.precision)
 
-    torch.manual_seed(config.seed)
-    policy = _build_policy(config, facts)
+    torch.manual_seed(config.seed)  # the same initial weights on every rank
+    policy = _build_policy(config, facts).to(ctx.device)
     sampler = torch.Generator().manual_seed(config.seed)
-    # with prefetching the index draws run in a thread: the shifts need their own generator to stay reproducible
-    shifts = torch.Generator().manual_seed(config.seed + 1) if config.prefetch else sampler
+    # with prefetching the index draws run in a thread, and under torchrun every rank shifts its own shard:
+    # the shifts need their own generator to keep the batches reproducible
+    shifts = torch.Generator().manual_seed(config.seed + 1) if config.prefetch or ctx.enabled else sampler
     dataset = make_sft_buffer(
         config.demos,
         chunk_size=config.chunk_size,
@@ -443,8 +524,12 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
         # without prefetching the shifts draw from the sampler's generator: its saved state resumes both exactly
         augment=RandomShift(config.augment_pad, generator=shifts) if config.augment == "shift" else None,
         prefetch=config.prefetch,
-        transforms=[PromptTransform(policy.prompt_builder, scheme=config.scheme)],
+        transforms=[PromptTransform(policy.prompt_builder, scheme=config.scheme)]
+        + ([CallTargetFromCaption()] if config.call_coef > 0 else []),  # call label: caption != ""
+        device=ctx.device,
     )
+    if ctx.enabled:
+        dataset.shard(ctx.rank, ctx.world_size)  # every rank draws the global batch, keeps its disjoint shard
     annotation = read_annotation(config.demos) if config.evidence == "demos" else None
     kind = "gen-cot" if config.scheme == "generate" else ("in-context" if config.evidence == "demos" else "bc")
     record = {
@@ -460,70 +545,136 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
             "evaluation must reproduce); annotate them with `talker-rl data-engine --write-to` or "
             "talker_rl.data.annotate_demos."
         )
-    loss_fn = MaskedBCLoss(policy, scheme=config.scheme, text_coef=config.text_coef, label_sigma=config.label_sigma)
+    if config.call_coef > 0 and annotation is not None and annotation.non_keyframe != "empty":
+        raise ValueError(
+            f"--call-coef reads the call labels as 'the step has a caption', but the demos in {config.demos!r} were "
+            f"annotated with non_keyframe={annotation.non_keyframe!r} (captions carried over non-keyframes); "
+            "annotate them with non_keyframe='empty' (the default), or pass --call-coef 0."
+        )
+    loss_fn = MaskedBCLoss(policy, scheme=config.scheme, text_coef=config.text_coef, label_sigma=config.label_sigma,
+                           call_coef=config.call_coef)
+    if config.call_coef > 0:
+        loss_fn.set_keys(call_target=schema.TOOL_CALL_TARGET_KEY)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    # everything is validated: from here on the run really starts, and only now is anything written
+    scaler = torch.amp.GradScaler(ctx.device.type, enabled=dtype is torch.float16)
+    # everything is validated: from here on the run really starts, and only now is anything written (by rank 0)
+    ctx.barrier()  # every rank has read the old run before rank 0 moves it aside
     moved = None
-    if config.overwrite and out.is_dir() and any(out.iterdir()):
-        moved = move_aside(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _write_config(out, config)
+    if ctx.is_main:
+        if config.overwrite and out.is_dir() and any(out.iterdir()):
+            moved = move_aside(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_config(out, config)
+    ctx.barrier()
     start = 0
     saver = training_checkpoint(
         policy, optimizer, sampler, record, sampler_state=dataset.generator_state,
-        augment=shifts if shifts is not sampler else None,
+        # under torchrun the shifts are re-seeded from the sampler's stream every batch: nothing of theirs to save
+        augment=shifts if config.prefetch else None,
     )
+    if scaler.is_enabled():
+        saver.register("grad_scaler", scaler)
     rotation = checkpoint_rotation(out, config.keep_checkpoints)
     checkpoint = None
     if config.resume:
-        checkpoint = load_latest_intact(saver, out)
+        # rank 0 first: it renames corrupt checkpoints aside; then the others load the same one
+        if ctx.is_main:
+            checkpoint = load_latest_intact(saver, out, map_location=ctx.device)
+        ctx.barrier()
+        if not ctx.is_main:
+            checkpoint = load_latest_intact(saver, out, map_location=ctx.device)
         if checkpoint is not None:
             start = int(saver.manifest(checkpoint)["metadata"]["step"])
-    _trim_csv_logs(out, start)
-    logger = _make_logger(config.logger, out)
-    if logger is not None and start == 0:
-        logger.log_hparams(asdict(config))
+    logger = None
+    if ctx.is_main:
+        _trim_csv_logs(out, start)
+        logger = _make_logger(config.logger, out)
+        if logger is not None and start == 0:
+            logger.log_hparams(asdict(config))
+    model = loss_fn
+    if ctx.enabled:
+        # after the resume: DDP broadcasts rank 0's weights; a parameter some batch leaves without a
+        # gradient must not stall the reduction
+        model = torch.nn.parallel.DistributedDataParallel(
+            LossForDDP(loss_fn), device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+            find_unused_parameters=True,
+        )
+    micro = config.batch_size // pieces
+    autocast = (lambda: torch.autocast(ctx.device.type, dtype=dtype)) if dtype is not None else nullcontext
 
     metrics: dict[str, float] = {}
     policy.train()
-    bar = tqdm(range(start, config.steps), initial=start, total=config.steps, desc="train-sft", disable=not progress,
-               position=progress_position)
+    bar = tqdm(range(start, config.steps), initial=start, total=config.steps, desc="train-sft",
+               disable=not progress or not ctx.is_main, position=progress_position)
     for step in bar:
-        losses = loss_fn(dataset.sample())
-        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        shard = dataset.sample()  # this rank's [batch_size / world_size] rows of the step's global batch
+        parts = [shard[k * micro:(k + 1) * micro] for k in range(config.grad_accum_steps)] if pieces > 1 else [shard]
+        # one piece: the plain token mean; several: each term weighted by its share of the global token count
+        weights = token_weights([token_counts(loss_fn, part) for part in parts], ctx) if pieces > 1 else [None]
         optimizer.zero_grad(set_to_none=True)
-        total.backward()
+        logged: dict[str, torch.Tensor] = {}
+        for k, (part, weight) in enumerate(zip(parts, weights)):
+            last = k == len(parts) - 1
+            with model.no_sync() if ctx.enabled and not last else nullcontext():  # one all-reduce per step
+                with autocast():
+                    losses = model(part)
+                if weight is None:
+                    total = sum(v for name, v in losses.items() if name.startswith("loss_"))
+                else:
+                    total = sum(v * weight[name] for name, v in losses.items() if name.startswith("loss_"))
+                scaler.scale(total).backward()
+            for name, value in losses.items():
+                if name.startswith("num_"):
+                    continue
+                if weight is None:
+                    share = 1.0
+                elif name.startswith("loss_"):  # this piece's part of the global token mean
+                    share = weight[name] / ctx.world_size
+                else:  # diagnostics: the mean over every piece of every rank
+                    share = 1.0 / pieces
+                logged[name] = logged.get(name, 0.0) + value.detach() * share  # no host sync before a log step
+        scaler.unscale_(optimizer)
         clip = config.grad_clip if config.grad_clip > 0 else float("inf")
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
         for group in optimizer.param_groups:
             group["lr"] = _lr(config, step)
-        optimizer.step()
+        scaler.step(optimizer)
+        scaler.update()
         done = step + 1
         if done % config.log_every == 0 or done == config.steps:
-            metrics = {k: float(v.detach()) for k, v in losses.items() if not k.startswith("num_")}
+            names = sorted(logged)
+            summed = ctx.all_reduce_sum(torch.tensor([float(logged[name]) for name in names], dtype=torch.float64))
+            metrics = {name: float(value) for name, value in zip(names, summed)}
             metrics.update(grad_norm=float(grad_norm), lr=_lr(config, step))
             if logger is not None:
                 for name, value in metrics.items():
                     logger.log_scalar(name, value, step=done)
-            bar.set_postfix(loss=f"{float(total.detach()):.3f}", acc=f"{metrics['action_accuracy']:.2f}")
+            loss_value = sum(v for name, v in metrics.items() if name.startswith("loss_"))
+            bar.set_postfix(loss=f"{loss_value:.3f}", acc=f"{metrics['action_accuracy']:.2f}")
         if done % config.checkpoint_every == 0 or done == config.steps:
-            checkpoint = rotation.save(saver, step=done, metadata={"step": done})
-            write_checkpoint_digest(checkpoint)
+            if ctx.is_main:
+                checkpoint = rotation.save(saver, step=done, metadata={
+                    "step": done, "world_size": ctx.world_size, "grad_accum_steps": config.grad_accum_steps})
+                write_checkpoint_digest(checkpoint)
+            ctx.barrier()  # no rank runs ahead of a checkpoint being written
     bar.close()
     final = out / _POLICY
-    staged = out / f".{_POLICY}.partial"
-    if staged.exists():
-        shutil.rmtree(staged)
-    save_policy(policy, staged, record)
-    if final.exists():  # the policy of this run's previous end (same weights up to the resumed steps)
-        shutil.rmtree(final)
-    staged.rename(final)
-    evaluation = teacher_forced_accuracy(policy, loss_fn, dataset, batch_size=config.batch_size)
+    evaluation = {"action_accuracy": None}
     curves = None
-    if logger is not None:
-        logger.log_scalar("final_action_accuracy", evaluation["action_accuracy"], step=config.steps)
-        if config.logger == "csv":
-            curves = save_curves(out / "logs")
+    if ctx.is_main:
+        staged = out / f".{_POLICY}.partial"
+        if staged.exists():
+            shutil.rmtree(staged)
+        save_policy(policy, staged, record)
+        if final.exists():  # the policy of this run's previous end (same weights up to the resumed steps)
+            shutil.rmtree(final)
+        staged.rename(final)
+        evaluation = teacher_forced_accuracy(policy, loss_fn, dataset, batch_size=micro)
+        if logger is not None:
+            logger.log_scalar("final_action_accuracy", evaluation["action_accuracy"], step=config.steps)
+            if config.logger == "csv":
+                curves = save_curves(out / "logs")
+    ctx.barrier()
     return {
         "out": str(out),
         "policy": str(final),
@@ -537,6 +688,9 @@ def run(config: TrainSFTConfig, *, progress: bool = True, progress_position: int
         "curves": None if curves is None else str(curves),
         "seconds": time.perf_counter() - start_time,
         "moved_aside": None if moved is None else str(moved),
+        "rank": ctx.rank,
+        "world_size": ctx.world_size,
+        "device": str(ctx.device),
     }
 
 

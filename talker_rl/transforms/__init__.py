@@ -32,6 +32,7 @@ from talker_rl.transforms._relations import (
     SpatialRelations,
 )
 from talker_rl.transforms._chunking import ChunkExecution
+from talker_rl.transforms._ensembling import TemporalEnsembling, ensemble_weights
 from talker_rl.transforms._reward import SparseTaskReward
 from talker_rl.transforms._robustness import CentroidNoise, DetectorDropout
 from talker_rl.transforms._seeding import EpisodeSeed
@@ -39,6 +40,7 @@ from talker_rl.transforms._seeding import EpisodeSeed
 __all__ = [
     "SparseTaskReward",
     "ChunkExecution",
+    "TemporalEnsembling",
     "MujocoGeometry",
     # transforms
     "EpisodeSeed",
@@ -57,6 +59,7 @@ __all__ = [
     "make_evidence_pipeline",
     # functions and constants
     "project_to_pixels",
+    "ensemble_weights",
     "sample_patches",
     "mix_seed",
     "GATING_SCHEDULES",

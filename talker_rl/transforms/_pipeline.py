@@ -95,6 +95,8 @@ def make_evidence_pipeline(
     episode_seed: bool = True,
     time_dim: int | None = None,
     traj_key: NestedKey | None = None,
+    guard_backends: bool = False,
+    backend_time_budget_s: float | None = None,
 ) -> Compose:
     """The evidence pipeline of the method as one :class:`~torchrl.envs.Compose`.
 
@@ -173,13 +175,20 @@ def make_evidence_pipeline(
             draws follow each row's content only). Default True.
         time_dim (int | None), traj_key (NestedKey | None): the time mode of
             every transform's ``forward`` (see above). Default None (rows alone).
+        guard_backends (bool): wrap the depth, detector and VLM backends in
+            :class:`~talker_rl.tools.GuardedBackend`, so that a backend that
+            raises abstains for that call (counted in the guard's ``errors``)
+            instead of ending the episode. Default False (errors propagate).
+        backend_time_budget_s (float | None): seconds a backend call may take
+            before it abstains (counted in ``timeouts``); implies
+            ``guard_backends``. Default None (no limit).
 
     Returns:
         The :class:`EvidencePipeline` (a :class:`~torchrl.envs.Compose`).
 
     Raises:
         ValueError: for an unknown ``backend``, ``cascade``, ``detector`` or
-            ``schedule``; for a cascade whose detector drops every box the
+            ``schedule``; for ``backend_time_budget_s <= 0``; for a cascade whose detector drops every box the
             fallback would catch (its box threshold at or above
             ``detector_threshold``); or out-of-range options (from the transforms).
         ModuleNotFoundError: with ``"hf"`` when transformers is not installed.
@@ -212,6 +221,10 @@ def make_evidence_pipeline(
         raise ValueError(f"detector must be 'grounding_dino' or 'owlv2', got {detector!r}.")
     if schedule is not None and schedule not in GATING_SCHEDULES:
         raise ValueError(f"schedule must be one of {list(GATING_SCHEDULES)} or None, got {schedule!r}.")
+    if backend_time_budget_s is not None and not float(backend_time_budget_s) > 0:
+        raise ValueError(
+            f"backend_time_budget_s must be > 0 seconds or None (no limit), got {backend_time_budget_s!r}."
+        )
     time = {"time_dim": time_dim, "traj_key": traj_key}
     if backend == "oracle":
         from talker_rl.tools._oracle import ScriptedVLM, SegmentationOracle, SimDepth
@@ -247,6 +260,14 @@ def make_evidence_pipeline(
                 f"VLM fallback could never fire for an unsure detection. Lower the detector's box "
                 f"threshold (hf_models={{'detector': {{'box_threshold': ...}}}}) or raise detector_threshold."
             )
+    if guard_backends or backend_time_budget_s is not None:
+        # after the threshold check: the guard does not expose the wrapped backend's attributes
+        from talker_rl.tools._guard import GuardedBackend
+
+        budget = {"time_budget_s": backend_time_budget_s}
+        depth_backend = GuardedBackend(depth_backend, "depth", **budget)
+        detector_backend = GuardedBackend(detector_backend, "detector", **budget)
+        vlm_backend = GuardedBackend(vlm_backend, "locator", **budget)
 
     transforms = [
         KeyframeGate(

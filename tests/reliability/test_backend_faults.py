@@ -77,3 +77,36 @@ def test_a_failing_cascade_abstains_and_the_episode_goes_on(caplog):
     assert source.tolist() == [schema.SOURCE_DETECTOR if t % 2 else schema.SOURCE_NONE for t in range(1, 7)]
     assert any("detector backend EveryOther raised RuntimeError: injected backend fault" in m for m in caplog.messages)
     assert any("took more than its budget of 0.02 s" in m for m in caplog.messages)
+
+
+def test_the_pipeline_guards_its_backends_when_asked():
+    from talker_rl.transforms._depth import DepthEstimation
+
+    plain = make_evidence_pipeline(period=1)
+    assert not any(isinstance(t.backend, GuardedBackend) for t in plain if hasattr(t, "backend"))
+    guarded = make_evidence_pipeline(period=1, backend_time_budget_s=0.5)
+    backends = {type(t).__name__: t.backend for t in guarded if hasattr(t, "backend")}
+    assert set(backends) == {"DepthEstimation", "ObjectDetection", "VLMLocator"}
+    assert all(isinstance(b, GuardedBackend) and b.time_budget_s == 0.5 for b in backends.values())
+    assert [b.kind for b in backends.values()] == ["depth", "detector", "locator"]
+    # a raising detector inside the guarded pipeline abstains; the same env without guard raises
+    for pipeline, raises in ((make_evidence_pipeline(period=1, guard_backends=True), False),
+                             (make_evidence_pipeline(period=1), True)):
+        detection = next(t for t in pipeline if isinstance(t, ObjectDetection))
+        inner = detection.backend.backend if isinstance(detection.backend, GuardedBackend) else None
+        if inner is not None:
+            detection.backend.backend = EveryOther(inner)
+        else:
+            detection.backend = EveryOther(detection.backend)
+        env = TransformedEnv(PointTabletopEnv(image_size=32, max_episode_steps=4), pipeline)
+        env.set_seed(0)
+        if raises:
+            with pytest.raises(RuntimeError, match="injected backend fault"):
+                env.reset()
+        else:
+            rollout = env.rollout(4, break_when_any_done=False)
+            assert rollout.shape[0] == 4 and detection.backend.errors == 3  # calls 1, 3, 5 of 5 raised
+        env.close()
+    assert isinstance(next(t for t in guarded if isinstance(t, DepthEstimation)).backend, GuardedBackend)
+    with pytest.raises(ValueError, match=r"backend_time_budget_s must be > 0 seconds or None \(no limit\), got 0"):
+        make_evidence_pipeline(backend_time_budget_s=0)

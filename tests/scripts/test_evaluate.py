@@ -249,3 +249,23 @@ def test_cli_prints_the_summary_table_first(checkpoints, tmp_path, capsys):
     assert lines[2].startswith(f"| testing:point | {successes}/2 | ")
     # the summary of run() follows the table (its layout is the CLI's), without the table
     assert str(tmp_path / "ev" / "results.json") in rest and "| testing:point |" not in rest
+
+
+def test_temporal_ensemble_decides_every_step_and_is_seeded(checkpoints):
+    ensembled = evaluate(checkpoints["bc"], temporal_ensemble=0.01, **EVAL)
+    assert ensembled["protocol"]["temporal_ensemble"] == 0.01 and ensembled["protocol"]["replan_every"] == 1
+    for row in ensembled["episodes"]:
+        assert row["decisions"] == row["steps"]  # one decision per env step
+        assert row["success"] or row["steps"] == EVAL["max_steps"]  # the rollout runs max_steps env steps
+    replan = evaluate(checkpoints["bc"], replan_every=1, **EVAL)  # the same decisions, the newest chunk's first action
+    assert [r["steps"] for r in replan["episodes"]] == [r["decisions"] for r in replan["episodes"]]
+    again = evaluate(checkpoints["bc"], temporal_ensemble=0.01, num_envs=2, **EVAL)  # seeded: any number of envs
+    assert _episodes(again) == _episodes(ensembled)
+    with pytest.raises(ValueError, match=r"temporal_ensemble decides every env step, but replan_every=2"):
+        evaluate(checkpoints["bc"], temporal_ensemble=0.01, replan_every=2, **EVAL)
+    with pytest.raises(ValueError, match=r"temporal_ensemble starts deciding at the reset, but wait_steps=2"):
+        evaluate(checkpoints["bc"], temporal_ensemble=0.01, wait_steps=2, **EVAL)
+    with pytest.raises(ValueError, match=r"temporal_ensemble must be >= 0"):
+        evaluate(checkpoints["bc"], temporal_ensemble=-0.5, **EVAL)
+    with pytest.raises(ValueError, match=r"--temporal-ensemble decides every env step, but --replan-every 4"):
+        EvalConfig(policy="x", temporal_ensemble=0.01, replan_every=4)

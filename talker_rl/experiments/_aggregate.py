@@ -1,0 +1,295 @@
+"""Aggregation of the finished eval cells into JSON, markdown tables and PNG plots.
+
+Pooling: a method's rate over seeds is the **pooled** rate, total successes / total
+episodes over its finished seeds, with the 95 % Wilson interval of those pooled counts
+(the episodes are treated as independent trials: the interval leaves out the
+seed-to-seed spread, which the per-seed table and the ``seed_mean`` / ``seed_std``
+entries show). In the ``main_table`` and ``data_efficiency`` layouts the methods of a
+task (and demo count) are compared on the seeds that every one of them finished, so
+each rate there pools the same seeds. Only cells with ``done.json`` count.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import shlex
+from pathlib import Path
+
+from talker_rl.experiments._plan import _product, plan_grid, variant_label
+from talker_rl.experiments._runner import read_done
+
+__all__ = ["aggregate", "collect_groups", "format_rate", "POOLING"]
+
+#: How rates over seeds are pooled (copied into every output file).
+POOLING = ("pooled rate = total successes / total episodes over the finished seeds; 95 % Wilson score interval "
+           "of the pooled counts; main_table / data_efficiency compare the methods on the seeds all of them finished")
+
+
+def format_rate(successes: int, episodes: int) -> str:
+    """``successes/episodes = rate % [low, high]`` with the 95 % Wilson interval, in percent.
+
+    Examples:
+        >>> format_rate(5, 10)
+        '5/10 = 50 % [24, 76]'
+    """
+    from talker_rl.evaluation._stats import wilson_interval
+
+    low, high = wilson_interval(successes, episodes)
+    return f"{successes}/{episodes} = {100 * successes / episodes:.0f} % [{100 * low:.0f}, {100 * high:.0f}]"
+
+
+def _pool(seeds: dict[int, dict]) -> dict:
+    from talker_rl.evaluation._stats import wilson_interval
+
+    successes = sum(s["successes"] for s in seeds.values())
+    episodes = sum(s["episodes"] for s in seeds.values())
+    rates = [s["success_rate"] for s in seeds.values()]
+    mean = sum(rates) / len(rates)
+    std = math.sqrt(sum((r - mean) ** 2 for r in rates) / (len(rates) - 1)) if len(rates) > 1 else 0.0
+    low, high = wilson_interval(successes, episodes)
+
+    def average(key):
+        values = [s[key] for s in seeds.values() if s.get(key) is not None]
+        return sum(values) / len(values) if values else None
+
+    return {"successes": successes, "episodes": episodes, "success_rate": successes / episodes, "ci95": [low, high],
+            "seeds": sorted(seeds), "seed_mean": mean, "seed_std": std, "decision_ms": average("decision_ms"),
+            "decisions_with_evidence": average("mean_decisions_with_evidence"),
+            "tool_calls": average("mean_tool_calls")}
+
+
+def collect_groups(config, *, root: str | Path | None = None) -> list[dict]:
+    """The grid's groups (task, demos, train variant, eval variant, method) with their finished seeds.
+
+    BC (and every policy that runs no tools) appears in every eval variant with the same
+    cells; BC appears in every train variant too.
+
+    Returns:
+        One dict per group: ``task``, ``demos``, ``train_variant``, ``eval_variant``,
+        ``method``, ``seeds`` (``{seed: {"successes", "episodes", "success_rate", "ci95",
+        "decision_ms", "mean_decisions_with_evidence", "mean_tool_calls", "cell"}}``),
+        ``missing_seeds`` and ``pooled`` (:data:`POOLING`; ``None`` without any seed).
+    """
+    from talker_rl.evaluation._stats import wilson_interval
+
+    root = Path(config.root if root is None else root)
+    planned, grid = plan_grid(config, root=root)
+    cells = {c.id: c for c in planned}
+    train_labels = [variant_label(v) for v in _product(config.train_sweep)]
+    eval_labels = [variant_label(v) for v in _product(config.eval_sweep)]
+    groups = []
+    for task in config.tasks:
+        for count in config.demos:
+            for train_variant in train_labels:
+                for eval_variant in eval_labels:
+                    for spec in config.method_specs():
+                        seeds, missing = {}, []
+                        for seed in config.seeds:
+                            cell = cells[grid[(task, count, train_variant, eval_variant, spec.name, seed)]]
+                            done = read_done(cell.directory(root), cell.id)
+                            if done is None:
+                                missing.append(seed)
+                                continue
+                            result = done["result"]
+                            successes, episodes = int(result["successes"]), int(result["episodes"])
+                            seeds[seed] = {
+                                "successes": successes, "episodes": episodes, "success_rate": successes / episodes,
+                                "ci95": list(wilson_interval(successes, episodes)),
+                                "decision_ms": result.get("decision_ms"),
+                                "mean_decisions_with_evidence": result.get("mean_decisions_with_evidence"),
+                                "mean_tool_calls": result.get("mean_tool_calls"), "cell": cell.id,
+                            }
+                        groups.append({"task": task, "demos": count, "train_variant": train_variant,
+                                       "eval_variant": eval_variant, "method": spec.name, "seeds": seeds,
+                                       "missing_seeds": missing, "pooled": _pool(seeds) if seeds else None})
+    return groups
+
+
+def _matched(groups: list[dict], methods: list[str]) -> tuple[dict[str, float], list[int], int | None]:
+    """Rates of ``methods`` pooled over the seeds all of them finished; those seeds; episodes per seed."""
+    by_method = {g["method"]: g for g in groups}
+    common = sorted(set.intersection(*(set(by_method[m]["seeds"]) for m in methods)))
+    if not common:
+        return {}, [], None
+    rates, episodes = {}, set()
+    for method in methods:
+        seeds = by_method[method]["seeds"]
+        rates[method] = sum(seeds[s]["successes"] for s in common) / sum(seeds[s]["episodes"] for s in common)
+        episodes |= {seeds[s]["episodes"] for s in common}
+    return rates, common, min(episodes)
+
+
+def _row_key(group: dict) -> tuple:
+    return group["task"], group["demos"], group["train_variant"], group["eval_variant"]
+
+
+def _markdown(config, groups: list[dict], command: str, sweeps: bool) -> str:
+    methods = [s.name for s in config.method_specs()]
+    head = ["task", "demos"] + (["train variant", "eval variant"] if sweeps else [])
+    rows: dict[tuple, dict[str, dict]] = {}
+    for group in groups:
+        rows.setdefault(_row_key(group), {})[group["method"]] = group
+
+    def lead(key):
+        return [key[0], str(key[1])] + ([key[2], key[3]] if sweeps else [])
+
+    lines = [f"# {config.name}", ""]
+    if config.description:
+        lines += [config.description.strip(), ""]
+    lines += [f"Regenerate: `{command}` (cells: `talker-rl experiment run --config {config.source}`).", "",
+              f"Pooling: {POOLING}. Only cells with `done.json` count.", "",
+              "## Success rate, pooled over seeds [95 % Wilson interval]", "",
+              "| " + " | ".join(head + methods) + " |", "|" + "---|" * (len(head) + len(methods))]
+    for key, by_method in rows.items():
+        cells = []
+        for method in methods:
+            pooled = by_method[method]["pooled"]
+            cells.append("-" if pooled is None else
+                         f"{format_rate(pooled['successes'], pooled['episodes'])} ({len(pooled['seeds'])} seeds)")
+        lines.append("| " + " | ".join(lead(key) + cells) + " |")
+    seeds = list(config.seeds)
+    lines += ["", "## Per seed", "", "| " + " | ".join(head + ["method"] + [f"seed {s}" for s in seeds]
+                                                       + ["mean ± std over seeds"]) + " |",
+              "|" + "---|" * (len(head) + 2 + len(seeds))]
+    for key, by_method in rows.items():
+        for method in methods:
+            group = by_method[method]
+            per_seed = [format_rate(group["seeds"][s]["successes"], group["seeds"][s]["episodes"])
+                        if s in group["seeds"] else "-" for s in seeds]
+            pooled = group["pooled"]
+            spread = "-" if pooled is None else f"{100 * pooled['seed_mean']:.0f} ± {100 * pooled['seed_std']:.0f} %"
+            lines.append("| " + " | ".join(lead(key) + [method] + per_seed + [spread]) + " |")
+    lines += ["", "## Decision cost (means over the finished seeds)", "",
+              "| " + " | ".join(head + ["method", "decision latency (ms)", "decisions with evidence / episode",
+                                        "tool calls / episode"]) + " |", "|" + "---|" * (len(head) + 4)]
+    for key, by_method in rows.items():
+        for method in methods:
+            pooled = by_method[method]["pooled"]
+            if pooled is None:
+                continue
+            values = [pooled["decision_ms"], pooled["decisions_with_evidence"], pooled["tool_calls"]]
+            lines.append("| " + " | ".join(lead(key) + [method] + ["-" if v is None else f"{v:.1f}" for v in values])
+                         + " |")
+    missing = [(g, s) for g in groups for s in g["missing_seeds"]]
+    if missing:
+        lines += ["", f"## Not finished ({len(missing)} eval cells)", ""]
+        lines += [f"- {g['task']} demos {g['demos']} {g['method']} seed {s}"
+                  + (f" ({g['train_variant']}, {g['eval_variant']})" if sweeps else "") for g, s in missing]
+    return "\n".join(lines) + "\n"
+
+
+def _plot(config, groups: list[dict], path: Path, command: str, sweeps: bool) -> bool:
+    if importlib.util.find_spec("matplotlib") is None:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [s.name for s in config.method_specs()]
+    rows: dict[tuple, dict[str, dict]] = {}
+    for group in groups:
+        rows.setdefault(_row_key(group), {})[group["method"]] = group
+    width = 0.8 / len(methods)
+    figure, axis = plt.subplots(figsize=(max(6.0, 1.2 * len(rows) * max(1, len(methods)) / 2), 4.2))
+    for m, method in enumerate(methods):
+        for r, by_method in enumerate(rows.values()):
+            group = by_method[method]
+            x = r + (m - (len(methods) - 1) / 2) * width
+            pooled = group["pooled"]
+            if pooled is None:
+                continue
+            rate, (low, high) = pooled["success_rate"], pooled["ci95"]
+            axis.bar(x, rate, width * 0.9, color=f"C{m}", label=method if r == 0 else None,
+                     yerr=[[rate - low], [high - rate]], capsize=3, alpha=0.75)
+            rates = [s["success_rate"] for s in group["seeds"].values()]
+            axis.plot([x] * len(rates), rates, "k.", markersize=5, label="per seed" if (r == 0 and m == 0) else None)
+    labels = []
+    for key in rows:
+        label = key[0].split(":", 1)[-1] + (f"\n{key[1]} demos" if len(config.demos) > 1 else "")
+        if sweeps:
+            label += f"\n{key[2]}\n{key[3]}"
+        labels.append(label)
+    axis.set_xticks(range(len(rows)), labels, fontsize=7)
+    axis.set_ylim(0, 1.05)
+    axis.set_ylabel("success rate")
+    axis.set_title(f"{config.name}: pooled over seeds, 95 % Wilson intervals; dots: seeds", fontsize=9)
+    if axis.get_legend_handles_labels()[0]:
+        axis.legend(fontsize=7, loc="upper right")
+    figure.text(0.01, 0.005, f"regenerate: {command}", fontsize=6, family="monospace")
+    figure.tight_layout(rect=(0, 0.03, 1, 1))
+    figure.savefig(path, dpi=120, metadata={"Description": f"regenerate: {command}"})
+    plt.close(figure)
+    return True
+
+
+def aggregate(config, *, root: str | Path | None = None, out: str | Path | None = None,
+              command: str | None = None) -> dict:
+    """Write ``<out>/<name>.json``, ``<name>_per_seed.json``, ``<name>.md`` and ``<name>.png``.
+
+    ``<name>.json`` has the config's layout: ``main_table``: ``{task: {method: rate,
+    "episodes": n, "seeds": k}}`` (``n`` evaluation episodes per seed, ``k`` seeds pooled,
+    the same for every method of the task); ``data_efficiency``: ``{task: {"<demos>":
+    {method: rate}}}``; ``generic``: the groups of :func:`collect_groups`. Each file also
+    holds ``"_meta"`` (in the PNG: a footer and its metadata): the command that regenerates
+    it, the pooling rule and the unfinished cells. Tasks (or counts) without a seed that
+    every method finished are left out of the layouts and listed in ``_meta.incomplete``.
+
+    Args:
+        config (ExperimentConfig): the grid.
+
+    Keyword Args:
+        root (str | Path, optional): the cells' folder (default: ``config.root``).
+        out (str | Path, optional): the output folder (default: ``config.results``).
+        command (str, optional): the command recorded in the files (default:
+            ``talker-rl experiment aggregate --config <config.source>``).
+
+    Returns:
+        ``{"files": [paths], "layout": the <name>.json content, "groups", "table" (markdown)}``.
+
+    Examples:
+        >>> import tempfile
+        >>> from talker_rl.experiments import ExperimentConfig
+        >>> config = ExperimentConfig(name="nothing_yet", tasks=["testing:point"], methods=["bc"],
+        ...                           root=tempfile.mkdtemp(), source="experiments/x.toml")
+        >>> aggregate(config, out=tempfile.mkdtemp())["layout"]["_meta"]["unfinished_eval_cells"]
+        1
+    """
+    root = Path(config.root if root is None else root)
+    out = Path(config.results if out is None else out)
+    if command is None:
+        command = shlex.join(["talker-rl", "experiment", "aggregate", "--config", config.source or "CONFIG"])
+    groups = collect_groups(config, root=root)
+    sweeps = bool(config.train_sweep or config.eval_sweep)
+    methods = [s.name for s in config.method_specs()]
+    unfinished = sum(len(g["missing_seeds"]) for g in groups)
+    meta = {"command": command, "config": config.source, "pooling": POOLING, "unfinished_eval_cells": unfinished,
+            "description": config.description}
+    incomplete = []
+    if config.layout in ("main_table", "data_efficiency"):
+        layout: dict = {}
+        for task in config.tasks:
+            for count in config.demos:
+                rates, common, episodes = _matched([g for g in groups if g["task"] == task and g["demos"] == count],
+                                                   methods)
+                if not common:
+                    incomplete.append({"task": task, "demos": count})
+                    continue
+                if config.layout == "main_table":
+                    layout[task] = {**rates, "episodes": episodes, "seeds": len(common)}
+                else:
+                    layout.setdefault(task, {})[str(count)] = rates
+        meta["incomplete"] = incomplete
+        layout["_meta"] = meta
+    else:
+        layout = {"_meta": meta, "groups": groups}
+    out.mkdir(parents=True, exist_ok=True)
+    table = _markdown(config, groups, command, sweeps)
+    paths = [out / f"{config.name}.json", out / f"{config.name}_per_seed.json", out / f"{config.name}.md"]
+    paths[0].write_text(json.dumps(layout, indent=1) + "\n")
+    paths[1].write_text(json.dumps({"_meta": meta, "groups": groups}, indent=1) + "\n")
+    paths[2].write_text(table)
+    if _plot(config, groups, out / f"{config.name}.png", command, sweeps):
+        paths.append(out / f"{config.name}.png")
+    return {"files": [str(p) for p in paths], "layout": layout, "groups": groups, "table": table}

@@ -1,0 +1,107 @@
+"""Aggregation from hand-built done.json files: exact pooled rates, Wilson bounds, matched seeds, tables."""
+import json
+
+import pytest
+
+from talker_rl.experiments import DONE_FILE, ExperimentConfig, aggregate, plan_cells
+
+# Wilson 95 % bounds computed by hand: centre (p + z^2/2n) / (1 + z^2/n), half width
+# z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n), z = 1.96
+WILSON = {(8, 20): (0.2188, 0.6134), (15, 20): (0.5313, 0.8881), (6, 10): (0.3127, 0.8318)}
+
+
+def _finish(cell, root, successes, episodes, **extra):
+    directory = cell.directory(root)
+    directory.mkdir(parents=True, exist_ok=True)
+    result = {"successes": successes, "episodes": episodes, "success_rate": successes / episodes,
+              "decision_ms": 10.0, "mean_decisions_with_evidence": 2.0, "mean_tool_calls": 4.0, **extra}
+    (directory / DONE_FILE).write_text(json.dumps({"id": cell.id, "stage": "eval", "result": result}))
+
+
+def _evals(config, root):
+    return {(c.labels["task"], c.labels["method"], c.labels["seed"], c.labels["demos"]): c
+            for c in plan_cells(config, root=root) if c.stage == "eval"}
+
+
+def test_main_table_pools_seeds_and_compares_methods_on_the_seeds_all_finished(tmp_path):
+    root = tmp_path / "cells"
+    config = ExperimentConfig(name="main_table", layout="main_table", tasks=["testing:point", "robosuite:Lift"],
+                              methods=["bc", "in_context"], demos=[3], seeds=[0, 1], root=str(root),
+                              source="experiments/main_table.toml")
+    cells = _evals(config, root)
+    counts = {("testing:point", "bc", 0): 3, ("testing:point", "bc", 1): 5,
+              ("testing:point", "in_context", 0): 6, ("testing:point", "in_context", 1): 9,
+              ("robosuite:Lift", "bc", 0): 2, ("robosuite:Lift", "bc", 1): 4,
+              ("robosuite:Lift", "in_context", 0): 6}  # Lift in_context seed 1 did not finish
+    for (task, method, seed), successes in counts.items():
+        _finish(cells[(task, method, seed, 3)], root, successes, 10)
+    # a half-written cell: outputs but no done.json -> never counted
+    half = cells[("robosuite:Lift", "in_context", 1, 3)].directory(root)
+    (half / "out").mkdir(parents=True)
+    (half / "out" / "results.json").write_text(json.dumps({"tasks": {"robosuite:Lift": {"successes": 10}}}))
+    # a corrupt marker counts as not finished either
+    (half / DONE_FILE).write_text('{"id": "eval-')
+
+    written = aggregate(config, root=root, out=tmp_path / "results", command="talker-rl experiment aggregate X")
+    table = json.loads((tmp_path / "results" / "main_table.json").read_text())
+    assert table == written["layout"]
+    assert table["testing:point"] == {"bc": 0.4, "in_context": 0.75, "episodes": 10, "seeds": 2}
+    # Lift: only seed 0 is finished by both methods
+    assert table["robosuite:Lift"] == {"bc": 0.2, "in_context": 0.6, "episodes": 10, "seeds": 1}
+    assert table["_meta"]["command"] == "talker-rl experiment aggregate X"
+    assert table["_meta"]["unfinished_eval_cells"] == 1 and table["_meta"]["incomplete"] == []
+
+    per_seed = json.loads((tmp_path / "results" / "main_table_per_seed.json").read_text())
+    groups = {(g["task"], g["method"]): g for g in per_seed["groups"]}
+    bc = groups[("testing:point", "bc")]["pooled"]
+    assert (bc["successes"], bc["episodes"], bc["success_rate"]) == (8, 20, 0.4)
+    assert [round(x, 4) for x in bc["ci95"]] == list(WILSON[(8, 20)])
+    assert bc["seed_mean"] == pytest.approx(0.4) and bc["seed_std"] == pytest.approx(0.1414, abs=1e-4)
+    ours = groups[("testing:point", "in_context")]["pooled"]
+    assert [round(x, 4) for x in ours["ci95"]] == list(WILSON[(15, 20)])
+    lift = groups[("robosuite:Lift", "in_context")]
+    assert lift["missing_seeds"] == [1] and lift["pooled"]["successes"] == 6  # the half-written 10 is not counted
+    assert [round(x, 4) for x in lift["pooled"]["ci95"]] == list(WILSON[(6, 10)])
+
+    markdown = (tmp_path / "results" / "main_table.md").read_text()
+    assert "Regenerate: `talker-rl experiment aggregate X`" in markdown
+    assert "| testing:point | 3 | 8/20 = 40 % [22, 61] (2 seeds) | 15/20 = 75 % [53, 89] (2 seeds) |" in markdown
+    assert "| testing:point | 3 | bc | 3/10 = 30 % [11, 60] | 5/10 = 50 % [24, 76] | 40 ± 14 % |" in markdown
+    assert "| robosuite:Lift | 3 | in_context | 6/10 = 60 % [31, 83] | - | 60 ± 0 % |" in markdown
+    assert "- robosuite:Lift demos 3 in_context seed 1" in markdown
+    assert (tmp_path / "results" / "main_table.png").stat().st_size > 1000
+
+
+def test_data_efficiency_layout(tmp_path):
+    root = tmp_path / "cells"
+    config = ExperimentConfig(name="data_efficiency", layout="data_efficiency", tasks=["testing:point"],
+                              methods=["bc", "in_context"], demos=[5, 10], seeds=[0], root=str(root))
+    cells = _evals(config, root)
+    for (task, method, seed, count), cell in cells.items():
+        _finish(cell, root, {"bc": 1, "in_context": 3}[method] * count // 5, 20)
+    aggregate(config, root=root, out=tmp_path / "results")
+    table = json.loads((tmp_path / "results" / "data_efficiency.json").read_text())
+    assert {k: v for k, v in table.items() if k != "_meta"} == {
+        "testing:point": {"5": {"bc": 0.05, "in_context": 0.15}, "10": {"bc": 0.1, "in_context": 0.3}}}
+    assert table["_meta"]["command"] == "talker-rl experiment aggregate --config CONFIG"
+
+
+def test_sweeps_reuse_tool_free_evaluations_in_every_variant(tmp_path):
+    root = tmp_path / "cells"
+    config = ExperimentConfig(name="robust", tasks=["testing:point"], methods=["bc", "in_context"], demos=[3],
+                              eval_sweep={"detector_dropout": [0.0, 0.6]}, root=str(root))
+    evals = [c for c in plan_cells(config, root=root) if c.stage == "eval"]
+    # dropout 0.0 is the training annotation's: the plain evaluation serves it, no second cell
+    assert sorted((c.labels["method"], str(c.labels["eval_variant"])) for c in evals) == [
+        ("bc", "None"), ("in_context", "base"), ("in_context", "detector_dropout=0.6")]
+    for cell in evals:
+        if cell.stage == "eval":
+            drop = cell.labels["eval_variant"]
+            _finish(cell, root, {None: 4, "base": 7, "detector_dropout=0.6": 2}[drop], 10)
+    groups = aggregate(config, root=root, out=tmp_path / "results")["groups"]
+    rates = {(g["eval_variant"], g["method"]): g["pooled"]["success_rate"] for g in groups}
+    assert rates == {("detector_dropout=0.0", "bc"): 0.4, ("detector_dropout=0.0", "in_context"): 0.7,
+                     ("detector_dropout=0.6", "bc"): 0.4, ("detector_dropout=0.6", "in_context"): 0.2}
+    table = (tmp_path / "results" / "robust.md").read_text()
+    assert "| testing:point | 3 | base | detector_dropout=0.6 | 4/10 = 40 % [17, 69] (1 seeds) | " \
+           "2/10 = 20 % [6, 51] (1 seeds) |" in table
