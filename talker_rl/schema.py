@@ -35,6 +35,9 @@ __all__ = [
     "VLA_ACTION_KEY",
     "ACTION_CHUNK_KEY",
     "ENSEMBLE_KEY",
+    "SEED_TAG_KEY",
+    "STEP_TAG_KEY",
+    "EXPERT_ACTION_KEY",
     "ENSEMBLE_PREDICTIONS_KEY",
     "ENSEMBLE_VALID_KEY",
     "ACTION_IS_PAD_KEY",
@@ -334,6 +337,15 @@ ENSEMBLE_KEY: NestedKey = "temporal_ensemble"
 ENSEMBLE_PREDICTIONS_KEY: NestedKey = (ENSEMBLE_KEY, "predictions")
 #: Which entries of ``ENSEMBLE_PREDICTIONS_KEY`` hold a prediction, bool ``[H, H]``.
 ENSEMBLE_VALID_KEY: NestedKey = (ENSEMBLE_KEY, "valid")
+
+
+# -- seeded collection (talker_rl.collectors) -------------------------------
+#: Observation entry of ``ScheduledSeeds``, int64 ``[1]``: the episode's seed (``-1``: a filler episode).
+SEED_TAG_KEY: NestedKey = "scheduled_seed"
+#: Observation entry of ``ScheduledSeeds``, int64 ``[1]``: steps since the episode's reset.
+STEP_TAG_KEY: NestedKey = "scheduled_step"
+#: Observation entry of ``ExpertAction``: the scripted expert's next action.
+EXPERT_ACTION_KEY: NestedKey = "expert_action"
 
 
 # -- GRPO stage (talker_rl.objectives.GRPOLoss) ----------------------------

@@ -102,12 +102,10 @@ __all__ = [
 
 _log = logging.getLogger("talker_rl")
 
-#: Observation entry of :class:`ScheduledSeeds` (int64 ``[1]``): the episode's seed (``-1``: a filler episode).
-SEED_TAG_KEY = "scheduled_seed"
-#: Observation entry of :class:`ScheduledSeeds` (int64 ``[1]``): steps since the episode's reset.
-STEP_TAG_KEY = "scheduled_step"
-#: Observation entry of :class:`ExpertAction`: the expert's next action.
-EXPERT_ACTION_KEY = "expert_action"
+# the keys live in talker_rl.schema, re-exported here
+SEED_TAG_KEY = schema.SEED_TAG_KEY
+STEP_TAG_KEY = schema.STEP_TAG_KEY
+EXPERT_ACTION_KEY = schema.EXPERT_ACTION_KEY
 BACKENDS = ("local", "multi", "ray")
 _RAY_HINT = "pip install talker_rl[distributed]"
 

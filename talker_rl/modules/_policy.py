@@ -171,6 +171,22 @@ def _key_from_json(value):
     return value if value is None or isinstance(value, str) else tuple(value)
 
 
+def write_stored_call_log_prob(out: TensorDictBase, tensordict: TensorDictBase, call_logits: torch.Tensor | None,
+                               keys) -> TensorDictBase:
+    """Write the log-probability of the call token stored in ``tensordict`` under ``call_logits`` into ``out``.
+
+    Shared by :meth:`InContextVLA.log_prob` and
+    :meth:`talker_rl.rl.TemperatureSampling.log_prob` (with tempered logits).
+    Nothing is written without call logits or without a stored call token.
+    ``keys`` holds ``tool_call`` and ``tool_call_log_prob``.
+    """
+    token = tensordict.get(keys.tool_call, None)
+    if call_logits is not None and token is not None:
+        log_probs = call_logits.float().log_softmax(-1)
+        out.set(keys.tool_call_log_prob, log_probs.gather(-1, token.long().unsqueeze(-1)).squeeze(-1))
+    return out
+
+
 class InContextVLA(VLAWrapperBase):
     """In-context VLA policy (paper Eq. 3): instruction + image + evidence -> action chunk.
 
@@ -956,11 +972,7 @@ class InContextVLA(VLAWrapperBase):
         finally:
             self._want_call = False
             self._call_logits = None
-        token = tensordict.get(self._tensor_keys.tool_call, None)
-        if call_logits is not None and token is not None:
-            log_probs = call_logits.float().log_softmax(-1)
-            out.set(self._tensor_keys.tool_call_log_prob, log_probs.gather(-1, token.long().unsqueeze(-1)).squeeze(-1))
-        return out
+        return write_stored_call_log_prob(out, tensordict, call_logits, self._tensor_keys)
 
     # -- checkpoints --------------------------------------------------------------------------
     def config_dict(self) -> dict:

@@ -66,6 +66,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.vla import VLAWrapperBase
 
 from talker_rl import schema
+from talker_rl.modules._policy import write_stored_call_log_prob
 
 __all__ = ["TemperatureSampling", "make_group_env", "collect_groups", "EPISODE_KEYS"]
 
@@ -230,11 +231,7 @@ class TemperatureSampling(VLAWrapperBase):
             call_logits = self._call_logits
         finally:
             self._call_logits = None
-        token = tensordict.get(self._tensor_keys.tool_call, None)
-        if call_logits is not None and token is not None:
-            log_probs = call_logits.float().log_softmax(-1)
-            out.set(self._tensor_keys.tool_call_log_prob, log_probs.gather(-1, token.long().unsqueeze(-1)).squeeze(-1))
-        return out
+        return write_stored_call_log_prob(out, tensordict, call_logits, self._tensor_keys)
 
 
 class _GroupWorker:
