@@ -316,9 +316,16 @@ def _held_out(checkpoint, config: TrainGRPOConfig, env_name: str, execute: int, 
         progress=progress,
     )
     rows = results["episodes"]
+    return _held_out_summary([config.eval_seed + k for k in range(len(rows))], [bool(r["success"]) for r in rows],
+                             [sum(r["tool_calls"].values()) for r in rows])
+
+
+def _held_out_summary(seeds: list[int], successes: list[bool], tool_calls: list[int]) -> dict:
+    """Rates over the held-out episodes, and per episode (seed order) for paired comparisons."""
     return {
-        "success_rate": sum(bool(r["success"]) for r in rows) / len(rows),
-        "tool_calls_per_episode": sum(sum(r["tool_calls"].values()) for r in rows) / len(rows),
+        "success_rate": sum(successes) / len(successes),
+        "tool_calls_per_episode": sum(tool_calls) / len(tool_calls),
+        "per_episode": {"seed": list(seeds), "success": list(successes), "tool_calls": list(tool_calls)},
     }
 
 
@@ -366,7 +373,7 @@ def _held_out_calls(checkpoint, config: TrainGRPOConfig, env_name: str, execute:
     finally:
         if not env.is_closed:
             env.close()
-    return {"success_rate": sum(successes) / len(successes), "tool_calls_per_episode": sum(tool_calls) / len(tool_calls)}
+    return _held_out_summary(seeds, successes, tool_calls)
 
 
 def run(config: TrainGRPOConfig, *, progress: bool = True) -> dict:
@@ -577,6 +584,11 @@ def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
             "sft": sft["success_rate"],
             "sft_grpo": grpo["success_rate"],
             "tool_calls_per_episode": {"sft": sft["tool_calls_per_episode"], "sft_grpo": grpo["tool_calls_per_episode"]},
+            "per_episode": {
+                "seed": sft["per_episode"]["seed"],
+                "sft": {k: sft["per_episode"][k] for k in ("success", "tool_calls")},
+                "sft_grpo": {k: grpo["per_episode"][k] for k in ("success", "tool_calls")},
+            },
         }
     return {
         "out": str(out),

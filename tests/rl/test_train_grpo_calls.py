@@ -5,31 +5,10 @@ import torch
 from talker_rl.data import EvidenceConfig
 from talker_rl.evaluation import load_policy, save_policy
 from talker_rl.modules import InContextVLA
-from talker_rl.scripts import train_grpo
 from talker_rl.scripts.train_grpo import TrainGRPOConfig, run
-from talker_rl.testing import PointTabletopEnv
 
 FAST = {"env": "testing:point", "groups_per_iteration": 2, "group_size": 4, "max_steps": 4, "batch_size": 8,
         "lr": 1e-2, "threads": 1, "logger": "none"}
-
-
-class _ReachRight(PointTabletopEnv):
-    """The point env where success is moving the gripper 4 cm to the right: random episodes succeed sometimes."""
-
-    def _sim_reset(self, rng):
-        super()._sim_reset(rng)
-        self._start_x = float(self.mj_data.mocap_pos[0][0])
-
-    def _sim_success(self) -> bool:
-        return float(self.mj_data.mocap_pos[0][0]) > self._start_x + 0.04
-
-
-class _ReachRightEnv:
-    def __init__(self, name, size, horizon):
-        self.size, self.horizon = size, horizon
-
-    def __call__(self):
-        return _ReachRight(image_size=self.size or 16, max_episode_steps=self.horizon)
 
 
 def _init(tmp_path, tool_calls=True):
@@ -46,8 +25,7 @@ def _init(tmp_path, tool_calls=True):
     return path
 
 
-def test_tool_calls_run_end_to_end(tmp_path, monkeypatch):
-    monkeypatch.setattr(train_grpo, "_BaseEnv", _ReachRightEnv)  # the rewards of a group differ
+def test_tool_calls_run_end_to_end(tmp_path, reach_right):
     init = _init(tmp_path)
     summary = run(TrainGRPOConfig(init=str(init), out=str(tmp_path / "run"), iterations=2, tool_calls=True,
                                   eval_episodes=2, **FAST), progress=False)
@@ -65,6 +43,10 @@ def test_tool_calls_run_end_to_end(tmp_path, monkeypatch):
     assert held_out["episodes"] == 2 and set(held_out["tool_calls_per_episode"]) == {"sft", "sft_grpo"}
     # greedy with p(call) = 1/2 exactly: argmax picks index 0 (act), so the --init policy never calls
     assert held_out["tool_calls_per_episode"]["sft"] == 0.0
+    per_episode = held_out["per_episode"]
+    assert per_episode["seed"] == [10000, 10001] and per_episode["sft"]["tool_calls"] == [0, 0]
+    assert sum(per_episode["sft_grpo"]["tool_calls"]) / 2 == held_out["tool_calls_per_episode"]["sft_grpo"]
+    assert sum(per_episode["sft_grpo"]["success"]) / 2 == held_out["sft_grpo"]
 
 
 def test_tool_calls_need_a_call_head(tmp_path):

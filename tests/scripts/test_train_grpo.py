@@ -7,38 +7,11 @@ import torch
 
 from talker_rl.evaluation import latest_checkpoint, load_policy, save_policy
 from talker_rl.modules import InContextVLA
-from talker_rl.scripts import train_grpo
 from talker_rl.scripts.train_grpo import TrainGRPOConfig, run, train_seeds
-from talker_rl.testing import PointTabletopEnv
 
 # a tiny policy and a tiny run: 2 groups of 2 episodes of 4 steps (2 decisions of 2 actions) per iteration
 FAST = {"env": "testing:point", "groups_per_iteration": 2, "group_size": 2, "max_steps": 4, "batch_size": 4,
         "lr": 1e-3, "threads": 1, "logger": "none"}
-
-
-class _ReachRight(PointTabletopEnv):
-    """The point env where success is moving the gripper 4 cm to the right: random episodes succeed sometimes."""
-
-    def _sim_reset(self, rng):
-        super()._sim_reset(rng)
-        self._start_x = float(self.mj_data.mocap_pos[0][0])
-
-    def _sim_success(self) -> bool:
-        return float(self.mj_data.mocap_pos[0][0]) > self._start_x + 0.04
-
-
-class _ReachRightEnv:
-    def __init__(self, name, size, horizon):
-        self.size, self.horizon = size, horizon
-
-    def __call__(self):
-        return _ReachRight(image_size=self.size or 16, max_episode_steps=self.horizon)
-
-
-@pytest.fixture
-def reach_right(monkeypatch):
-    """train-grpo's rollouts play _ReachRight (the rewards of a group differ, so the policy is updated)."""
-    monkeypatch.setattr(train_grpo, "_BaseEnv", _ReachRightEnv)
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +110,11 @@ def test_cli_runs_train_grpo(init, tmp_path, capsys):
     assert held_out["task"] == "testing:point" and held_out["episodes"] == 2
     assert 0.0 <= held_out["sft"] <= 1.0 and 0.0 <= held_out["sft_grpo"] <= 1.0
     assert held_out["tool_calls_per_episode"] == {"sft": 0.0, "sft_grpo": 0.0}
+    per_episode = held_out["per_episode"]  # the rates are the means of the paired per-seed outcomes
+    assert per_episode["seed"] == [10000, 10001]
+    for name in ("sft", "sft_grpo"):
+        assert sum(per_episode[name]["success"]) / 2 == held_out[name]
+        assert per_episode[name]["tool_calls"] == [0, 0]
     assert main(["train-grpo", "--init", str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "no such folder" in capsys.readouterr().err
 
