@@ -59,7 +59,8 @@ def test_required_flags_are_shown_and_enforced(command, capsys):
         metavar = field.upper()
         # in the usage line without brackets, in the option list with "(required)"
         assert f" {flag} {metavar}" in usage and f"[{flag} {metavar}]" not in usage, usage
-        line = text.split(f"  {flag} {metavar}", 1)[1].split("\n  --", 1)[0]
+        # in the option list (a wrapped usage line may also start with the flag)
+        line = text.split("\noptions:\n", 1)[1].split(f"  {flag} {metavar}", 1)[1].split("\n  --", 1)[0]
         assert "(required)" in line and "(default:" not in line, line
     with pytest.raises(SystemExit) as exit_info:
         _parser().parse_args([command])

@@ -8,6 +8,8 @@
   parser and the check every realisation passes.
 * :class:`Lexicon`: the paraphrase tables; :class:`ParaphraseExpander` grows
   them offline with a causal LM, keeping only entries that pass the filter.
+* :func:`load_heldout_instructions` and :class:`HeldoutInstructions`: the stored
+  set of paraphrased instructions held out from training (the diversity study).
 
 The caption is written at the root key :data:`CAPTION_KEY` (``"caption"``):
 torchrl 0.14.1's ``ParallelEnv`` cannot step a sub-tensordict that mixes
@@ -70,9 +72,17 @@ __all__ = [
     "RoundTripFilter",
     "ParaphraseExpander",
     "RENDERER_PROMPT",
+    "HELDOUT_INSTRUCTIONS_FILE",
+    "build_heldout_instructions",
+    "load_heldout_instructions",
+    "heldout_instruction",
+    "HeldoutInstructions",
 ]
 
-_LAZY = {"ParaphraseExpander": "talker_rl.captions._paraphrase", "RENDERER_PROMPT": "talker_rl.captions._paraphrase"}
+_LAZY = {"ParaphraseExpander": "talker_rl.captions._paraphrase", "RENDERER_PROMPT": "talker_rl.captions._paraphrase",
+         **{name: "talker_rl.captions._heldout" for name in (
+             "HELDOUT_INSTRUCTIONS_FILE", "build_heldout_instructions", "load_heldout_instructions",
+             "heldout_instruction", "HeldoutInstructions")}}
 
 
 def __getattr__(name: str):

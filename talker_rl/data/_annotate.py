@@ -27,7 +27,24 @@ ANNOTATION_FILE = "annotation.json"
 
 @dataclass
 class EvidenceConfig:
-    """The evidence configuration: tools, keyframe gate and caption engine (validated on creation)."""
+    """The evidence configuration: tools, keyframe gate and caption engine (validated on creation).
+
+    Records written before a field existed load with its default
+    (:meth:`from_dict`), which is what those runs used.
+
+    Raises:
+        ValueError: for an out-of-range number, an unknown ``backend``,
+            ``cascade``, ``non_keyframe``, ``invalid`` or ``schedule``, or
+            ``schedule="periodic"`` with ``period=0``.
+
+    Examples:
+        >>> config = EvidenceConfig(schedule="initial", centroid_noise_px=10.0)
+        >>> config.schedule, config.centroid_noise_px, EvidenceConfig.from_dict({"period": 3}).schedule
+        ('initial', 10.0, None)
+        >>> EvidenceConfig(centroid_noise_px=-1.0)  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        ValueError: centroid_noise_px must be a number of pixels >= 0 (0: no noise), got -1.0.
+    """
 
     seed: int = 0
     """seed of the caption engine and the evidence pipeline"""
@@ -53,8 +70,41 @@ class EvidenceConfig:
     """caption of non-keyframe steps: empty, or the last keyframe's"""
     invalid: Literal["raise", "abstain"] = "abstain"
     """invalid evidence (NaN / out-of-image pixels): raise, or describe the object as not located"""
+    schedule: Literal["initial", "gripper_change", "periodic", "every_decision"] | None = None
+    """a row of the gating sweep (overrides period except for periodic, and the gripper-change trigger); empty: period + gripper changes"""
+    centroid_noise_px: float = 0.0
+    """Gaussian noise (sigma, pixels) on the located objects' centroids (robustness studies)"""
+    noise_score_decay_px: float | None = None
+    """with centroid noise: multiply the score by exp(-abs(noise) / this), so that the cascade's VLM fallback can fire; empty: scores unchanged"""
 
     def __post_init__(self) -> None:
+        from talker_rl.transforms import GATING_SCHEDULES
+
+        if self.schedule == "":  # an empty command-line value: no schedule
+            self.schedule = None
+        if self.schedule is not None and self.schedule not in GATING_SCHEDULES:
+            raise ValueError(
+                f"Unknown schedule {self.schedule!r}. Available: {list(GATING_SCHEDULES)}, or None for period "
+                "and gripper changes."
+            )
+        if self.schedule == "periodic" and self.period < 1:
+            raise ValueError(
+                f"schedule 'periodic' needs period >= 1 (keyframes every period decisions), got period={self.period}; "
+                "pass --period N, or schedule 'gripper_change' for no periodic keyframes."
+            )
+        if isinstance(self.centroid_noise_px, bool) or not isinstance(self.centroid_noise_px, (int, float)) \
+                or not self.centroid_noise_px >= 0:
+            raise ValueError(
+                f"centroid_noise_px must be a number of pixels >= 0 (0: no noise), got {self.centroid_noise_px!r}."
+            )
+        if self.noise_score_decay_px is not None and (
+            isinstance(self.noise_score_decay_px, bool) or not isinstance(self.noise_score_decay_px, (int, float))
+            or not self.noise_score_decay_px > 0
+        ):
+            raise ValueError(
+                f"noise_score_decay_px must be a number of pixels > 0, or None (scores unchanged), got "
+                f"{self.noise_score_decay_px!r}."
+            )
         if self.pool_size < 1:
             raise ValueError(f"pool_size must be >= 1, got {self.pool_size}.")
         if self.decision_every < 1:
@@ -145,6 +195,9 @@ def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None
         detector_threshold=config.detector_threshold,
         detector_dropout=config.detector_dropout,
         vlm_describe_prob=config.vlm_describe_prob,
+        schedule=config.schedule,
+        centroid_noise_px=config.centroid_noise_px,
+        noise_score_decay_px=config.noise_score_decay_px,
         seed=config.seed,
         time_dim=time_dim,
         traj_key=traj_key,

@@ -1,6 +1,7 @@
 """Evaluation: checkpoints (discovery, the evidence record, the torchrl training checkpoint), statistics,
 training curves, seeded rollouts through torchrl envs (``SerialEnv`` / ``ParallelEnv``), and seeded evaluation during
-training on ``torchrl.collectors.Evaluator``, and the counterfactual-evidence probe."""
+training on ``torchrl.collectors.Evaluator``, evaluation on torchrl's collectors across worker processes or Ray
+(:func:`evaluate_on_collector`), and the counterfactual-evidence probe."""
 from talker_rl.evaluation._checkpoint import (
     CHECKPOINT_PREFIX,
     CHECKPOINTS_DIR,
@@ -15,8 +16,9 @@ from talker_rl.evaluation._checkpoint import (
     training_checkpoint,
     write_evidence_record,
 )
+from talker_rl.evaluation._collected import evaluate_on_collector
 from talker_rl.evaluation._curves import save_curves
-from talker_rl.evaluation._evaluate import caption_mode, evaluate
+from talker_rl.evaluation._evaluate import EVIDENCE_OVERRIDABLE, caption_mode, evaluate, override_evidence
 from talker_rl.evaluation._probe import counterfactual_pairs, counterfactual_probe, episode_steps
 from talker_rl.evaluation._rollout import EVIDENCE_READ_KEY, EvalPolicy, StepRecorder, make_eval_env, run_episodes
 from talker_rl.evaluation._training import SeedSchedule, TrainingEvaluator, episode_metrics
@@ -24,6 +26,9 @@ from talker_rl.evaluation._stats import format_summary_table, summarize_task, wi
 
 __all__ = [
     "evaluate",
+    "evaluate_on_collector",
+    "override_evidence",
+    "EVIDENCE_OVERRIDABLE",
     "caption_mode",
     "counterfactual_probe",
     "counterfactual_pairs",

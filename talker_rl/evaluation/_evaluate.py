@@ -22,6 +22,14 @@ Protocol (every option is an argument of :func:`evaluate`):
       annotation online; a BC policy sees empty captions; a Gen-CoT policy
       writes its own evidence and no tool runs. A checkpoint without the
       record raises unless ``evidence="none"`` (empty captions).
+    * ``instructions="heldout"`` replaces the env's instruction at reset (and
+      every step) with a seeded draw from the stored held-out paraphrases of
+      the same form and objects (:class:`~talker_rl.captions.HeldoutInstructions`,
+      never used in training); the object phrases, and so the evidence, stay.
+    * ``evidence_overrides`` changes test-time settings of that record
+      (:data:`EVIDENCE_OVERRIDABLE`: tool failures, noise, cascade, gate),
+      never what the policy was trained to read; the training annotation is
+      left as it is and ``protocol`` records both.
 
 Results (returned, and ``<out>/results.json``): per episode ``task``,
 ``episode``, ``seed``, ``success``, ``steps`` (policy steps), ``decisions``,
@@ -37,10 +45,62 @@ from __future__ import annotations
 import functools
 import json
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-__all__ = ["evaluate", "caption_mode"]
+__all__ = ["evaluate", "caption_mode", "EVIDENCE_OVERRIDABLE", "override_evidence"]
+
+#: Fields of :class:`~talker_rl.data.EvidenceConfig` an evaluation may change at test time: tool failures and
+#: noise, the cascade, the keyframe gate and the renderer's realisations. The others (seed, backend,
+#: decision_every, non_keyframe) define what the policy was trained to read.
+EVIDENCE_OVERRIDABLE = ("detector_dropout", "centroid_noise_px", "noise_score_decay_px", "cascade",
+                        "detector_threshold", "vlm_describe_prob", "single_template", "pool_size", "invalid",
+                        "schedule", "period")
+
+
+def override_evidence(record: Mapping[str, Any], overrides: Mapping[str, Any] | None) -> dict:
+    """The evidence record ``record`` with the test-time ``overrides`` applied (validated).
+
+    Args:
+        record (Mapping): the policy's evidence config (fields of
+            :class:`~talker_rl.data.EvidenceConfig`; missing ones take their defaults).
+        overrides (Mapping, optional): field -> value, fields of :data:`EVIDENCE_OVERRIDABLE`.
+
+    Returns:
+        Every field of the changed config (:meth:`~talker_rl.data.EvidenceConfig.to_dict`).
+
+    Raises:
+        TypeError: when ``overrides`` is not a mapping.
+        ValueError: for a field outside :data:`EVIDENCE_OVERRIDABLE` (named,
+            with the allowed list) or an invalid value.
+
+    Examples:
+        >>> changed = override_evidence({"period": 5}, {"detector_dropout": 1.0, "cascade": "detector"})
+        >>> changed["period"], changed["detector_dropout"], changed["cascade"]
+        (5, 1.0, 'detector')
+        >>> override_evidence({}, {"seed": 3})  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        ValueError: evidence_overrides cannot change ['seed'] ...
+    """
+    from talker_rl.data._annotate import EvidenceConfig
+
+    overrides = {} if overrides is None else overrides
+    if not isinstance(overrides, Mapping):
+        raise TypeError(
+            f"evidence_overrides must be a mapping of evidence field -> value (e.g. {{'detector_dropout': 0.3}}), "
+            f"got {type(overrides).__name__}: {overrides!r}."
+        )
+    refused = sorted(set(overrides) - set(EVIDENCE_OVERRIDABLE))
+    if refused:
+        raise ValueError(
+            f"evidence_overrides cannot change {refused}: only test-time settings that leave what the policy was "
+            f"trained to read unchanged can be overridden: {list(EVIDENCE_OVERRIDABLE)}."
+        )
+    try:
+        return EvidenceConfig.from_dict({**dict(record), **dict(overrides)}).to_dict()
+    except (ValueError, TypeError) as error:
+        raise type(error)(f"evidence_overrides {dict(overrides)}: {error}") from error
 
 
 class _TaskEnv:
@@ -55,6 +115,23 @@ class _TaskEnv:
         base = make_env(self.name, **({"image_size": self.size} if self.size else {}))
         base.max_episode_steps = self.horizon
         return base
+
+
+def _worker_transforms(evidence_config: dict | None, instructions: str) -> list:
+    """A worker's transforms: the evidence pipeline (or none), with the held-out instructions before its parser."""
+    from talker_rl.data import build_evidence
+    from talker_rl.transforms import EpisodeSeed, InstructionParser
+
+    parts = list(build_evidence(evidence_config)) if evidence_config is not None else []
+    if instructions == "heldout":
+        from talker_rl.captions._heldout import HeldoutInstructions
+
+        where = next((i for i, t in enumerate(parts) if isinstance(t, InstructionParser)), None)
+        if where is None:  # no pipeline: an episode seed of its own for the draw
+            parts = [EpisodeSeed(), HeldoutInstructions(), *parts]
+        else:  # after the pipeline's EpisodeSeed, before its parser
+            parts.insert(where, HeldoutInstructions())
+    return parts
 
 
 def caption_mode(kind: str | None, evidence: str, record_evidence: dict | None, *, path: str = "") -> str:
@@ -130,6 +207,8 @@ def evaluate(
     replan_every: int = 0,
     temporal_ensemble: float | None = None,
     evidence: Literal["auto", "pipeline", "none"] = "auto",
+    evidence_overrides: Mapping[str, Any] | None = None,
+    instructions: Literal["env", "heldout"] = "env",
     image_size: int = 0,
     num_envs: int = 1,
     backend: Literal["serial", "parallel"] = "serial",
@@ -158,6 +237,13 @@ def evaluate(
             step (:class:`~talker_rl.transforms.TemporalEnsembling`; needs
             ``replan_every`` 0 or 1). ``None`` (default): open-loop chunks.
         evidence (str): ``"auto"``, ``"pipeline"`` or ``"none"`` (see the protocol).
+        evidence_overrides (Mapping, optional): test-time changes of the
+            policy's evidence record, field -> value, fields of
+            :data:`EVIDENCE_OVERRIDABLE` (e.g. ``{"detector_dropout": 0.3}``);
+            recorded in ``protocol["evidence_overrides"]``, the config the
+            pipeline ran with in ``protocol["evidence"]``. Default None.
+        instructions (str): ``"env"`` (default) or ``"heldout"``: replace the
+            env's instruction with a seeded held-out paraphrase (see the protocol).
         image_size (int): camera size (0: the training size).
         num_envs (int): env workers; results do not depend on it.
         backend (str): ``"serial"`` (a torchrl ``SerialEnv``, one process) or
@@ -183,6 +269,10 @@ def evaluate(
             config (unless ``evidence="none"``), an unknown env name, a policy
             whose action dim, state dim or image size does not match the env,
             ``replan_every`` above the policy's ``chunk_size``, ``num_envs < 1``,
+            ``evidence_overrides`` naming a field outside :data:`EVIDENCE_OVERRIDABLE`,
+            holding an invalid value or given for a policy that runs no evidence
+            pipeline (BC, Gen-CoT, ``evidence="none"``), an unknown
+            ``instructions``, an instruction the held-out set has no form for,
             an unknown ``backend`` or device, or ``videos`` with ``backend="parallel"``.
 
     Examples:
@@ -192,7 +282,6 @@ def evaluate(
     """
     from tqdm.auto import tqdm
 
-    from talker_rl.data import build_evidence
     from talker_rl.envs import available_envs, make_env
     from talker_rl.evaluation._checkpoint import load_policy
     from talker_rl.evaluation._rollout import EvalPolicy, make_eval_env, run_episodes
@@ -204,6 +293,11 @@ def evaluate(
             raise ValueError(f"{name} must be >= {low}, got {value}.")
     if backend not in ("serial", "parallel"):
         raise ValueError(f"Unknown backend {backend!r}. Available: ['serial', 'parallel'].")
+    if instructions not in ("env", "heldout"):
+        raise ValueError(
+            f"Unknown instructions {instructions!r}. Available: ['env', 'heldout'] (the env's own, or the stored "
+            "held-out paraphrases)."
+        )
     if backend == "parallel" and int(videos) > 0 and out is not None:
         raise ValueError(
             f"videos={videos} needs backend='serial': the frames are recorded in the worker envs, which a "
@@ -211,6 +305,8 @@ def evaluate(
         )
     from talker_rl._device import resolve_device
 
+    override_evidence({}, evidence_overrides)  # unknown fields and bad values fail before the checkpoint is read
+    overrides = dict(evidence_overrides or {})
     device = resolve_device(device, argument="device")
     loaded = load_policy(checkpoint)
     names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
@@ -223,6 +319,12 @@ def evaluate(
         if name not in known:
             raise ValueError(f"Unknown env name {name!r}. Available: {known}.")
     mode = caption_mode(loaded["kind"], evidence, loaded.get("evidence"), path=loaded["path"])
+    if overrides and mode != "pipeline":
+        raise ValueError(
+            f"evidence_overrides {overrides} change the evidence pipeline, but the {loaded['kind']} policy "
+            f"{loaded['path']!r} is evaluated with caption mode {mode!r} (no pipeline runs); pass no overrides, or "
+            "evaluate an In-Context policy (trained on annotated demos)."
+        )
     policy = loaded["policy"]
     if int(replan_every) > policy.chunk_size:
         raise ValueError(
@@ -255,6 +357,9 @@ def evaluate(
         "chunk_size": policy.chunk_size,
         "caption_mode": mode,
         "annotation": loaded.get("evidence") if mode == "pipeline" else None,
+        "evidence_overrides": overrides,
+        "instructions": instructions,
+        "evidence": None,
         "decision_every": execute if mode == "pipeline" else None,
         "image_size": list(size) if isinstance(size, tuple) else (size or None),
         "num_envs": int(num_envs),
@@ -270,7 +375,8 @@ def evaluate(
     if mode == "pipeline":
         recorded = loaded["evidence"]
         recorded = recorded.to_dict() if hasattr(recorded, "to_dict") else dict(recorded)
-        evidence_config = {**recorded, "decision_every": execute}
+        evidence_config = {**override_evidence(recorded, overrides), "decision_every": execute}
+        protocol["evidence"] = evidence_config
     tasks: dict[str, dict] = {}
     records: list[dict] = []
     video_paths: list[str] = []
@@ -288,7 +394,8 @@ def evaluate(
         want_videos = out is not None and int(videos) > 0
         batched, workers = make_eval_env(
             make_base, num_envs=min(int(num_envs), int(episodes)),
-            evidence=functools.partial(build_evidence, evidence_config) if mode == "pipeline" else None,
+            evidence=functools.partial(_worker_transforms, evidence_config, instructions)
+            if mode == "pipeline" or instructions == "heldout" else None,
             record=want_videos, backend=backend, mp_start_method=mp_start_method,
             temporal_ensemble=None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble)),
         )

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from talker_rl.evaluation._evaluate import EVIDENCE_OVERRIDABLE
+
 __all__ = ["ExperimentConfig", "MethodSpec", "METHODS", "LAYOUTS", "load_experiment", "EVAL_OVERRIDABLE",
            "MISSING_EVAL_OPTIONS"]
 
@@ -43,18 +45,13 @@ METHODS: dict[str, MethodSpec] = {
 #: Aggregation layouts: ``generic`` (every group), ``main_table`` and ``data_efficiency`` (issue 14's shapes).
 LAYOUTS = ("generic", "main_table", "data_efficiency")
 
-#: Evidence fields that an evaluation can change at test time (through the policy view, see the runner).
-EVAL_OVERRIDABLE = ("detector_dropout", "cascade", "detector_threshold", "vlm_describe_prob", "single_template",
-                    "pool_size", "invalid")
+#: The ``eval_sweep`` keys: evidence fields that an evaluation can change at test time
+#: (``talker-rl eval --evidence-override KEY=VALUE``) and ``instructions`` (``"env"`` / ``"heldout"``,
+#: ``talker-rl eval --instructions``).
+EVAL_OVERRIDABLE = (*EVIDENCE_OVERRIDABLE, "instructions")
 
 #: Test-time settings of the paper's studies that the evaluation cannot apply yet, and why.
 MISSING_EVAL_OPTIONS = {
-    "centroid_noise_px": "make_evidence_pipeline(centroid_noise_px=) exists, but EvidenceConfig (the evidence "
-                         "record that evaluate() builds the pipeline from) has no such field",
-    "schedule": "make_evidence_pipeline(schedule=) exists (gating rows initial / gripper_change / periodic / "
-                "every_decision), but EvidenceConfig has no such field; use train_sweep.period (0: initial + "
-                "gripper changes, 1: every decision) for the rows it can express",
-    "instructions": "no paraphrased-instruction set and no evaluate() option to replace the env's instruction",
     "objects": "no env option for unseen objects or look-alike distractors",
 }
 
@@ -63,7 +60,7 @@ _RUNNER_OWNED = {
     "collect": ("env", "episodes", "out", "overwrite"),
     "annotate": ("demos", "write_to", "episodes", "out", "overwrite", "examples"),
     "train": ("demos", "evidence", "scheme", "out", "seed", "overwrite", "resume"),
-    "eval": ("policy", "out", "env", "evidence"),
+    "eval": ("policy", "out", "env", "evidence", "evidence_override", "instructions"),
 }
 _TOP_KEYS = ("name", "description", "layout", "tasks", "methods", "demos", "seeds", "root", "results",
              "demos_per_seed", "collect", "annotate", "train", "eval", "train_sweep", "eval_sweep", "overrides",

@@ -75,9 +75,9 @@ class Cell:
     ``data-engine`` / ``train-sft`` / ``eval``); ``options`` only those the experiment set
     (they, the stage and the input cells make the id's hash, so equal work gets the same
     folder in every experiment sharing the root); ``needs`` are the ids of its input cells;
-    ``labels`` place it in the grid (task, method, demos, seed, train and eval variant);
-    ``view`` is, for an eval cell with a test-time evidence change, the policy view to
-    build: ``{"policy": <trained policy dir>, "evidence": {field: value}}``.
+    ``labels`` place it in the grid (task, method, demos, seed, train and eval variant).
+    An eval cell with a test-time evidence change passes it as ``evidence_override``
+    (``talker-rl eval --evidence-override KEY=VALUE``, see :attr:`evidence_overrides`).
     """
 
     id: str
@@ -86,10 +86,16 @@ class Cell:
     options: dict
     needs: tuple = ()
     labels: dict = field(default_factory=dict)
-    view: dict | None = None
 
     def directory(self, root: str | Path) -> Path:
         return Path(root) / self.id
+
+    @property
+    def evidence_overrides(self) -> dict:
+        """The test-time evidence changes of an eval cell (``{}`` for the others)."""
+        from talker_rl.scripts.evaluate import parse_evidence_overrides
+
+        return parse_evidence_overrides(self.options.get("evidence_override", []))
 
     @property
     def command(self) -> str:
@@ -106,7 +112,10 @@ def cell_command(stage: str, options: dict) -> str:
     words = ["talker-rl", _SUBCOMMAND[stage]]
     for key, value in options.items():
         flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
+        if isinstance(value, list):  # a repeatable flag
+            for item in value:
+                words += [flag, str(item)]
+        elif isinstance(value, bool):
             words.append(flag if value else "--no-" + key.replace("_", "-"))
         else:
             words += [flag, str(value)]
@@ -127,16 +136,28 @@ def _build(stage: str, options: dict) -> dict:
 _INPUTS = ("demos", "policy")
 
 
-def _make_cell(root: Path, stage: str, name: str, options: dict, *, needs=(), labels=None, outputs=(), view=None) -> Cell:
-    # the hash leaves out the paths (they derive from the ids) so that a moved root keeps its cells
+def _override_text(key: str, value) -> str:
+    """``KEY=VALUE`` for ``--evidence-override``: a string stays bare unless it would read as JSON."""
+    if isinstance(value, str):
+        try:
+            json.loads(value)
+        except json.JSONDecodeError:
+            return f"{key}={value}"
+    return f"{key}={json.dumps(value)}"
+
+
+def _make_cell(root: Path, stage: str, name: str, options: dict, *, needs=(), labels=None, outputs=(),
+               overrides=None) -> Cell:
+    # the hash leaves out the paths (they derive from the ids) so that a moved root keeps its cells; the
+    # test-time changes enter it under "view", as when they were policy views, so that cell ids stay the same
     settings = {k: v for k, v in options.items() if k not in outputs and k not in _INPUTS}
-    changes = None if view is None else view["evidence"]
-    cell_id = f"{stage}-{name}-{_digest({'stage': stage, 'options': settings, 'needs': list(needs), 'view': changes})}"
+    key = {"stage": stage, "options": settings, "needs": list(needs), "view": overrides or None}
+    cell_id = f"{stage}-{name}-{_digest(key)}"
     out = root / cell_id
     resolved = {k: (str(out / v) if k in outputs else v) for k, v in options.items()}
-    if view is not None:
-        resolved["policy"] = str(out / "policy-view")
-    return Cell(cell_id, stage, _build(stage, resolved), resolved, tuple(needs), dict(labels or {}), view)
+    if overrides:
+        resolved["evidence_override"] = [_override_text(k, v) for k, v in overrides.items()]
+    return Cell(cell_id, stage, _build(stage, resolved), resolved, tuple(needs), dict(labels or {}))
 
 
 def plan_cells(config, *, root: str | Path | None = None) -> list[Cell]:
@@ -188,7 +209,7 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
     eval_variants = _product(config.eval_sweep)
     for variant in eval_variants:
         try:
-            EvidenceConfig(**variant)
+            EvidenceConfig(**{k: v for k, v in variant.items() if k != "instructions"})
         except (ValueError, TypeError) as error:
             raise type(error)(f"eval_sweep variant {variant}: {error}") from error
     for task in config.tasks:
@@ -233,17 +254,20 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
                 policy = str(trained.directory(root) / "out")
                 recorded = EvidenceConfig.from_dict(evidence).to_dict() if spec.annotated else {}
                 for eval_variant in eval_variants:
-                    # only what differs from the training annotation needs a policy view (tool-free policies: none)
-                    change = {k: v for k, v in eval_variant.items() if recorded.get(k) != v} if spec.reads_tools else {}
-                    view = None
-                    if change:
-                        view = {"policy": str(trained.directory(root) / "out" / "policy"), "evidence": change}
+                    # only what differs from the training annotation is overridden (tool-free policies: nothing);
+                    # every policy reads the instructions
+                    instructions = eval_variant.get("instructions", "env")
+                    change = {k: v for k, v in eval_variant.items()
+                              if k != "instructions" and recorded.get(k) != v} if spec.reads_tools else {}
+                    shown = {**change, **({"instructions": instructions} if instructions != "env" else {})}
+                    options = {"policy": policy, "env": task, "out": "out", **eval_opts}
+                    if instructions != "env":  # absent for "env": the cells planned before the option keep their ids
+                        options["instructions"] = instructions
                     evaluated = add(_make_cell(
                         root, "eval",
-                        f"{slug}-n{count}-{spec.name}-seed{seed}-{_variant_slug(change)}",
-                        {"policy": policy, "env": task, "out": "out", **eval_opts},
-                        needs=[trained.id], outputs=("out",), view=view,
-                        labels={**labels, "eval_variant": variant_label(change) if spec.reads_tools else None},
+                        f"{slug}-n{count}-{spec.name}-seed{seed}-{_variant_slug(shown)}",
+                        options, needs=[trained.id], outputs=("out",), overrides=change,
+                        labels={**labels, "eval_variant": variant_label(shown) if spec.reads_tools or shown else None},
                     ))
                     key = (task, count, variant_label(train_variant), variant_label(eval_variant), spec.name, seed)
                     grid[key] = evaluated.id

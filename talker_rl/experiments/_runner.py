@@ -86,29 +86,7 @@ def cell_state(cell: Cell, root: str | Path) -> str:
 
 def _cell_record(cell: Cell) -> dict:
     return {"id": cell.id, "stage": cell.stage, "command": cell.command, "config": cell.config,
-            "options": cell.options, "needs": list(cell.needs), "labels": cell.labels, "view": cell.view}
-
-
-def _build_view(cell: Cell) -> Path:
-    """The policy folder with a test-time evidence change: links to the weights, an edited ``evidence.json``."""
-    from talker_rl.data._annotate import EvidenceConfig
-    from talker_rl.evaluation._checkpoint import EVIDENCE_FILE, read_evidence_record
-
-    source = Path(cell.view["policy"])
-    target = Path(cell.config["policy"])
-    record = read_evidence_record(source)
-    if record is None or record.get("evidence") is None:
-        raise ValueError(f"{source} has no evidence config to change at test time (its record: {record}).")
-    if target.exists():
-        shutil.rmtree(target)
-    target.mkdir(parents=True)
-    for entry in source.iterdir():
-        if entry.name != EVIDENCE_FILE:
-            os.symlink(os.path.relpath(entry, target), target / entry.name)
-    changed = EvidenceConfig.from_dict({**record["evidence"], **cell.view["evidence"]}).to_dict()
-    record = {**record, "evidence": changed, "test_time_change": dict(cell.view["evidence"]), "of": str(source)}
-    (target / EVIDENCE_FILE).write_text(json.dumps(record, indent=1))
-    return target
+            "options": cell.options, "needs": list(cell.needs), "labels": cell.labels}
 
 
 def _run_stage(cell: Cell, progress: bool) -> dict:
@@ -136,8 +114,6 @@ def _run_stage(cell: Cell, progress: bool) -> dict:
     from talker_rl.scripts.evaluate import EvalConfig
     from talker_rl.scripts.evaluate import run as evaluate
 
-    if cell.view is not None:
-        _build_view(cell)
     # exactly what `talker-rl eval` runs (its progress bar included)
     summary = evaluate(EvalConfig(**config))
     task = summary["tasks"][cell.labels["task"]]

@@ -50,7 +50,7 @@ def _base_type(annotation):
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
-    """Add one ``--flag`` per field of ``cls`` (bools get ``--flag/--no-flag``)."""
+    """Add one ``--flag`` per field of ``cls`` (bools get ``--flag/--no-flag``, lists a repeatable flag)."""
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     for field in dataclasses.fields(cls):
@@ -74,6 +74,12 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
             parser.add_argument(
                 flag, dest=field.name, choices=choices, default=default,
                 type=type(choices[0]), help=f"{help_text} (default: {default})",
+            )
+        elif typing.get_origin(kind) is list or kind is list:
+            # a repeatable flag (argparse copies the default before appending)
+            parser.add_argument(
+                flag, dest=field.name, action="append", type=str, default=list(default or []),
+                help=f"{help_text} (repeatable)",
             )
         else:
             parser.add_argument(

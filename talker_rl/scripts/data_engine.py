@@ -10,7 +10,11 @@ round-trip-filtered ``<spatial>`` caption is rendered per keyframe, and the
 statistics of the paper's appendix J are accumulated (defined in
 :mod:`talker_rl.data._engine_stats`): episodes, annotated keyframes, detector
 success %, VLM fallback %, average realisations per tuple, average injections
-per episode (plus the round-trip rejection rate).
+per episode (plus the round-trip rejection rate). ``--schedule`` picks a row
+of the gating sweep (``initial``, ``gripper_change``, ``periodic``,
+``every_decision``; it overrides ``--period`` except for ``periodic``) and
+``--centroid-noise-px`` the Gaussian noise on the located centroids of the
+robustness study (``--noise-score-decay-px`` lowers their scores with it).
 
 With ``--write-to OUT`` the captioned demos are written to ``OUT`` (the same
 episodes plus ``"caption"``) together with ``OUT/annotation.json``, the

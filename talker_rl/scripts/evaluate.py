@@ -12,12 +12,19 @@ either backend, ``--device`` for the policy, chunk execution through
 ``decisions_with_evidence``, ``tool_calls``, ``timing``) and prints the
 summary table before the JSON summary. ``--videos K``: the first K episodes
 of each task as MP4 with the evidence drawn on the frames
-(:mod:`talker_rl.viz._overlay`).
+(:mod:`talker_rl.viz._overlay`). ``--evidence-override KEY=VALUE``
+(repeatable) changes a test-time setting of the policy's evidence record for
+this evaluation (e.g. ``detector_dropout=0.3``, ``cascade=detector``; the
+fields of :data:`~talker_rl.evaluation._evaluate.EVIDENCE_OVERRIDABLE`);
+each value is read as JSON, else as a string. ``--instructions heldout``
+replaces the env's instruction with a seeded draw from the stored held-out
+paraphrases (:mod:`talker_rl.captions._heldout`, never used in training).
 """
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass
+import json
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -27,7 +34,44 @@ from talker_rl.data import build_evidence
 from talker_rl.evaluation import evaluate, find_policy_dir, load_policy, wilson_interval
 
 # evaluate, load_policy, wilson_interval and build_evidence live in the library; re-exported for old imports.
-__all__ = ["EvalConfig", "evaluate", "load_policy", "wilson_interval", "build_evidence", "run", "add_arguments"]
+__all__ = ["EvalConfig", "evaluate", "load_policy", "wilson_interval", "build_evidence", "run", "add_arguments",
+           "parse_evidence_overrides"]
+
+
+def parse_evidence_overrides(items: list[str]) -> dict:
+    """``["KEY=VALUE", ...]`` (the ``--evidence-override`` flags) as a dict; each value JSON, else a string.
+
+    Args:
+        items (list[str]): ``KEY=VALUE`` strings.
+
+    Returns:
+        ``{KEY: value}`` in the order given.
+
+    Raises:
+        ValueError: for an item without ``=``, an empty key, or a key given twice.
+
+    Examples:
+        >>> parse_evidence_overrides(["detector_dropout=0.3", "cascade=detector", "single_template=true"])
+        {'detector_dropout': 0.3, 'cascade': 'detector', 'single_template': True}
+        >>> parse_evidence_overrides(["detector_dropout"])  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        ValueError: --evidence-override 'detector_dropout' is not KEY=VALUE ...
+    """
+    overrides: dict = {}
+    for item in items:
+        key, sep, text = str(item).partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(
+                f"--evidence-override {item!r} is not KEY=VALUE; pass e.g. --evidence-override detector_dropout=0.3."
+            )
+        if key in overrides:
+            raise ValueError(f"--evidence-override sets {key!r} twice ({items!r}); pass each field once.")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[key] = text  # a bare word: cascade=detector
+    return overrides
 
 
 @dataclass
@@ -52,6 +96,10 @@ class EvalConfig:
     """ACT's temporal ensemble: decide every env step and execute the weighted mean of every chunk predicting it, weight exp(M * age); M >= 0 (ACT: 0.01); -1: off"""
     evidence: Literal["auto", "pipeline", "none"] = "auto"
     """auto: as recorded in the checkpoint; pipeline: force its evidence config; none: empty captions"""
+    evidence_override: list[str] = field(default_factory=list)
+    """KEY=VALUE: change a test-time field of the policy's evidence record (detector_dropout, centroid_noise_px, noise_score_decay_px, cascade, detector_threshold, vlm_describe_prob, single_template, pool_size, invalid, schedule, period); VALUE is JSON, else a string"""
+    instructions: Literal["env", "heldout"] = "env"
+    """env: the env's instructions; heldout: a seeded paraphrase of each from the stored held-out set (same objects, verbs never seen in training)"""
     image_size: int = 0
     """evidence camera size (0: that of the training demos); must match training"""
     num_envs: int = 1
@@ -68,6 +116,12 @@ class EvalConfig:
     """output directory for results.json and videos/ (default: <run dir>/eval-<env>-seed<seed>)"""
     threads: int = 0
     """torch intra-op threads (0: leave torch's default)"""
+    collector: str = ""
+    """play the episodes on torchrl's collectors, the policy loaded in each worker: multi (MultiSyncCollector, one process per worker), ray (RayCollector actors), local (one Collector here); empty: --num-envs / --env-backend; the same episodes either way"""
+    workers: int = 1
+    """collector workers (with --collector); results do not depend on it"""
+    ray_address: str = ""
+    """with --collector ray: an existing Ray cluster (auto or HOST:PORT); empty: start Ray on this machine"""
 
     def __post_init__(self) -> None:
         if not self.policy:
@@ -89,6 +143,8 @@ class EvalConfig:
             )
         if self.evidence not in ("auto", "pipeline", "none"):
             raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['auto', 'pipeline', 'none'].")
+        if self.instructions not in ("env", "heldout"):
+            raise ValueError(f"Unknown instructions {self.instructions!r}. Available: ['env', 'heldout'].")
         if self.env_backend not in ("serial", "parallel"):
             raise ValueError(f"Unknown env_backend {self.env_backend!r}. Available: ['serial', 'parallel'].")
         if self.env_backend == "parallel" and self.videos:
@@ -96,9 +152,22 @@ class EvalConfig:
                 f"videos={self.videos} needs --env-backend serial (the frames are recorded in the worker envs, which "
                 "ParallelEnv keeps in other processes); pass --videos 0 or --env-backend serial."
             )
+        if self.collector not in ("", "multi", "ray", "local"):
+            raise ValueError(f"Unknown collector {self.collector!r}. Available: ['multi', 'ray', 'local'] (or empty).")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}.")
+        if self.collector and (self.videos or self.num_envs != 1):
+            raise ValueError(
+                f"--collector {self.collector} plays the episodes in its workers (--workers); it takes neither "
+                f"--videos ({self.videos}) nor --num-envs ({self.num_envs}): drop them, or drop --collector."
+            )
         from talker_rl._device import resolve_device
+        from talker_rl.evaluation._evaluate import override_evidence
 
         resolve_device(self.device, argument="--device")
+        if isinstance(self.evidence_override, str):
+            self.evidence_override = [self.evidence_override]
+        override_evidence({}, parse_evidence_overrides(self.evidence_override))  # fields and values, early
 
 
 def run(config: EvalConfig) -> dict:
@@ -117,11 +186,21 @@ def run(config: EvalConfig) -> dict:
         run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir
         label = (config.env or "default").replace(":", "-").replace(",", "+")
         out = str(run_dir / f"eval-{label}-seed{config.seed}")
-    skip = ("policy", "out", "threads", "env_backend", "temporal_ensemble")
+    skip = ("policy", "out", "threads", "env_backend", "temporal_ensemble", "evidence_override", "collector",
+            "workers", "ray_address")
     options = {k: v for k, v in asdict(config).items() if k not in skip}
     ensemble = config.temporal_ensemble if config.temporal_ensemble >= 0 else None
+    if config.collector:
+        from talker_rl.evaluation import evaluate_on_collector
+
+        options = {k: v for k, v in options.items() if k not in ("num_envs", "videos", "video_scale")}
+        results = evaluate_on_collector(
+            config.policy, out=out, progress=True, backend=config.collector, workers=config.workers,
+            ray_address=config.ray_address or None, temporal_ensemble=ensemble,
+            evidence_overrides=parse_evidence_overrides(config.evidence_override), **options)
+        return {**{k: v for k, v in results.items() if k != "episodes"}, "results": str(Path(out) / "results.json")}
     results = evaluate(config.policy, out=out, progress=True, backend=config.env_backend, temporal_ensemble=ensemble,
-                       **options)
+                       evidence_overrides=parse_evidence_overrides(config.evidence_override), **options)
     summary = {k: v for k, v in results.items() if k != "episodes"}
     summary["results"] = str(Path(out) / "results.json")
     return summary

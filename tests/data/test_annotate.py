@@ -5,7 +5,8 @@ import pytest
 
 from talker_rl import schema
 from talker_rl.cli import main
-from talker_rl.data import ANNOTATION_FILE, EvidenceConfig, annotate_demos, load_episode, read_annotation, read_manifest
+from talker_rl.data import (ANNOTATION_FILE, EvidenceConfig, annotate_demos, build_evidence, load_episode,
+                            read_annotation, read_manifest)
 from talker_rl.scripts.collect import CollectConfig, collect
 
 
@@ -72,3 +73,44 @@ def test_keyframes_fall_on_decision_steps(demos, tmp_path):
         assert all(c.startswith("<spatial>") for c in captions[0::2])  # period 1: every decision
     with pytest.raises(ValueError, match="decision_every must be >= 1"):
         EvidenceConfig(decision_every=0)
+
+
+def test_schedule_and_centroid_noise_reach_the_pipeline(demos, tmp_path):
+    target = tmp_path / "initial"
+    assert main(["data-engine", "--demos", str(demos), "--write-to", str(target), "--schedule", "initial",
+                 "--centroid-noise-px", "10", "--period", "1"]) == 0
+    stored = json.loads((target / ANNOTATION_FILE).read_text())
+    assert stored["schedule"] == "initial" and stored["centroid_noise_px"] == 10.0
+    assert stored["noise_score_decay_px"] is None
+    for record in read_manifest(target)["episodes"]:
+        captions = list(load_episode(target, record["index"])[schema.CAPTION_KEY])
+        # "initial" overrides period=1: the first decision is the only keyframe
+        assert captions[0].startswith("<spatial>") and all(not c for c in captions[1:])
+    every = annotate_demos(demos, tmp_path / "every", {"schedule": "every_decision", "period": 0})
+    captions = list(load_episode(tmp_path / "every", 0)[schema.CAPTION_KEY])
+    assert all(c.startswith("<spatial>") for c in captions) and every["evidence"]["schedule"] == "every_decision"
+    noise = [t for t in build_evidence(EvidenceConfig(centroid_noise_px=10.0, noise_score_decay_px=4.0))
+             if type(t).__name__ == "CentroidNoise"]
+    assert len(noise) == 1 and noise[0].sigma_px == 10.0 and noise[0].score_decay_px == 4.0
+    assert not [t for t in build_evidence(EvidenceConfig()) if type(t).__name__ == "CentroidNoise"]
+
+
+def test_records_without_the_new_fields_load_with_their_defaults(tmp_path):
+    old = {k: v for k, v in EvidenceConfig(period=4).to_dict().items()
+           if k not in ("schedule", "centroid_noise_px", "noise_score_decay_px")}
+    (tmp_path / ANNOTATION_FILE).write_text(json.dumps(old))
+    loaded = read_annotation(tmp_path)
+    assert loaded == EvidenceConfig(period=4)
+    assert (loaded.schedule, loaded.centroid_noise_px, loaded.noise_score_decay_px) == (None, 0.0, None)
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"schedule": "sometimes"}, r"Unknown schedule 'sometimes'. Available: \['initial', 'gripper_change', "
+                                r"'periodic', 'every_decision'\]"),
+    ({"schedule": "periodic", "period": 0}, r"schedule 'periodic' needs period >= 1 .* got period=0; pass --period"),
+    ({"centroid_noise_px": -2.0}, r"centroid_noise_px must be a number of pixels >= 0 .* got -2.0"),
+    ({"noise_score_decay_px": 0.0}, r"noise_score_decay_px must be a number of pixels > 0, or None .* got 0.0"),
+])
+def test_bad_schedule_and_noise(fields, message):
+    with pytest.raises(ValueError, match=message):
+        EvidenceConfig(**fields)

@@ -39,8 +39,13 @@ def _config(**changes):
     ({"seeds": [1, 1]}, r"seeds lists a value twice"),
     ({"layout": "wide"}, r"Unknown layout 'wide'\. Valid layouts: \['generic', 'main_table', 'data_efficiency'\]"),
     ({"layout": "main_table", "demos": [5, 10]}, r"layout 'main_table' needs one demos count"),
-    ({"eval_sweep": {"centroid_noise_px": [0, 10]}},
-     r"eval_sweep\.centroid_noise_px is not supported yet: .*EvidenceConfig .* has no such field"),
+    ({"eval_sweep": {"objects": ["unseen"]}},
+     r"eval_sweep\.objects is not supported yet: no env option for unseen objects"),
+    ({"eval_sweep": {"seed": [1, 2]}}, r"Unknown key 'seed' in eval_sweep\. Valid keys: \[.*'centroid_noise_px'"),
+    ({"eval_sweep": {"centroid_noise_px": [-1.0]}}, r"centroid_noise_px must be a number of pixels >= 0"),
+    ({"eval_sweep": {"instructions": ["env", "paraphrased"]}}, r"Unknown instructions 'paraphrased'\. Available"),
+    ({"eval": {"instructions": "heldout"}}, r"Unknown key\(s\) \['instructions'\] in \[eval\]"),
+    ({"eval": {"evidence_override": ["cascade=vlm"]}}, r"Unknown key\(s\) \['evidence_override'\] in \[eval\]"),
     ({"eval_sweep": {"detector_drop": [0.3]}}, r"Unknown key 'detector_drop' in eval_sweep\. Valid keys: \[.*"
                                                r"'detector_dropout'"),
     ({"eval_sweep": {"detector_dropout": 0.3}}, r"eval_sweep\.detector_dropout must be a non-empty list"),
@@ -97,13 +102,24 @@ def test_the_plan_shares_demos_annotation_and_tool_free_evaluations():
     assert f"period={annotate.config['period']}" == train.labels["train_variant"]
     bc = next(c for c in by_stage["train"] if c.labels["method"] == "bc")
     assert bc.config["evidence"] == "none" and bc.needs == (by_stage["collect"][0].id,)
-    view = next(c for c in by_stage["eval"] if c.labels["eval_variant"] == "detector_dropout=0.3")
-    assert view.view["evidence"] == {"detector_dropout": 0.3}
-    assert view.config["policy"] == f"r/{view.id}/policy-view"
+    changed = next(c for c in by_stage["eval"] if c.labels["eval_variant"] == "detector_dropout=0.3")
+    assert changed.evidence_overrides == {"detector_dropout": 0.3}
+    assert changed.config["evidence_override"] == ["detector_dropout=0.3"]
+    trained = next(c for c in cells if c.id == changed.needs[0])
+    assert changed.config["policy"] == f"r/{trained.id}/out"  # the trained policy itself, no copy or view
+    # the training annotation's value needs no override
+    same = next(c for c in by_stage["eval"]
+                if c.labels["eval_variant"] == "base" and c.labels["method"] == "in_context")
+    assert same.evidence_overrides == {} and same.config["evidence_override"] == []
     # the recorded command is the exact CLI call
-    words = shlex.split(view.command)
-    assert words[:2] == ["talker-rl", "eval"] and words[words.index("--policy") + 1] == view.config["policy"]
+    words = shlex.split(changed.command)
+    assert words[:2] == ["talker-rl", "eval"] and words[words.index("--policy") + 1] == changed.config["policy"]
     assert words[words.index("--env") + 1] == "testing:point"
+    assert words[words.index("--evidence-override") + 1] == "detector_dropout=0.3"
+    from talker_rl.cli import build_parser
+
+    parsed = build_parser().parse_args(words[1:])  # the command parses back to the cell's config
+    assert parsed.evidence_override == ["detector_dropout=0.3"] and parsed.policy == changed.config["policy"]
 
 
 def test_cell_ids_do_not_depend_on_the_root_and_change_with_the_settings():
@@ -128,7 +144,8 @@ def test_cost_estimate_from_unit_costs():
     assert estimate["total_s"] == pytest.approx(4 + 4 + 14.5 + 32)
 
 
-@pytest.mark.parametrize("name", ["main_table", "data_efficiency", "supervision", "gating", "robustness"])
+@pytest.mark.parametrize("name", ["main_table", "data_efficiency", "supervision", "gating", "robustness",
+                                  "robustness_noise", "diversity"])
 def test_shipped_configs_load(name):
     config = load_experiment(REPO / "experiments" / f"{name}.toml")
     assert config.name == name and config.results == "docs/results"
@@ -139,3 +156,17 @@ def test_shipped_configs_load(name):
         assert config.eval["episodes"] == 50 and config.layout == "main_table"
     if name == "data_efficiency":
         assert len(config.tasks) == 2 and config.demos == [5, 10, 25, 50] and config.layout == "data_efficiency"
+    if name == "gating":  # the paper's four rows, one annotation each per task
+        annotate = [c for c in cells if c.stage == "annotate"]
+        assert sorted(c.config["schedule"] for c in annotate) == sorted(
+            ["initial", "gripper_change", "periodic", "every_decision"] * 2)
+    if name == "diversity":  # every policy (BC included: it reads the instructions) x original / held-out
+        evals = [c for c in cells if c.stage == "eval" and c.labels["task"] == "robosuite:Lift"]
+        assert sorted(c.config["instructions"] for c in evals) == ["env"] * 3 + ["heldout"] * 3
+        assert {c.labels["eval_variant"] for c in evals if c.labels["method"] == "bc"} == {None, "instructions=heldout"}
+        assert all(("--instructions" in c.command) == (c.config["instructions"] == "heldout") for c in evals)
+    if name == "robustness_noise":  # 3 cascades x 4 noise levels per In-Context policy, one BC evaluation
+        evals = [c for c in cells if c.stage == "eval" and c.labels["task"] == "robosuite:Lift"]
+        noise = sorted({c.evidence_overrides.get("centroid_noise_px", 0.0) for c in evals})
+        assert len(evals) == 12 + 1 and noise == [0.0, 10.0, 20.0, 30.0]
+        assert all(c.evidence_overrides.get("noise_score_decay_px") == 10.0 for c in evals if c.evidence_overrides)

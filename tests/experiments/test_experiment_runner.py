@@ -73,7 +73,9 @@ def test_a_killed_run_resumes_and_redoes_only_unfinished_cells(tiny_config, tmp_
     assert done[("in_context", "detector_dropout=0.6")]["result"]["mean_tool_calls"] > 0
     # the test-time change reached the evaluation's pipeline, the training annotation did not change
     protocol = done[("in_context", "detector_dropout=0.6")]["result"]["protocol"]
-    assert protocol["annotation"]["detector_dropout"] == 0.6
+    assert protocol["evidence"]["detector_dropout"] == 0.6
+    assert protocol["evidence_overrides"] == {"detector_dropout": 0.6}
+    assert protocol["annotation"]["detector_dropout"] == 0.0
     assert json.loads((root / cells[1].id / "out" / "annotation.json").read_text())["detector_dropout"] == 0.0
 
     # a finished grid: nothing is run again

@@ -269,3 +269,119 @@ def test_temporal_ensemble_decides_every_step_and_is_seeded(checkpoints):
         evaluate(checkpoints["bc"], temporal_ensemble=-0.5, **EVAL)
     with pytest.raises(ValueError, match=r"--temporal-ensemble decides every env step, but --replan-every 4"):
         EvalConfig(policy="x", temporal_ensemble=0.01, replan_every=4)
+
+
+def _prompts(monkeypatch):
+    """Record (instruction, caption, object names) of every decision's row (the serial backend: in-process)."""
+    from talker_rl import schema
+    from talker_rl.evaluation._rollout import EvalPolicy
+
+    seen, act = [], EvalPolicy._act
+
+    def recording(self, row):
+        text = lambda key: getattr(row.get(key, ""), "data", row.get(key, ""))  # noqa: E731
+        seen.append((text(schema.INSTRUCTION_KEY), text(schema.CAPTION_KEY), text(schema.OBJECT_NAMES_KEY)))
+        return act(self, row)
+
+    monkeypatch.setattr(EvalPolicy, "_act", recording)
+    return seen
+
+
+def _target_claims(caption, names):
+    from talker_rl.captions import EntityTable, parse_spatial_caption
+
+    names = [names] if isinstance(names, str) else list(names)
+    parsed = parse_spatial_caption(caption, names=names)
+    assert parsed.ok, (caption, parsed.errors)
+    target = EntityTable.object_id(names[0], 0, names)
+    return {c.kind for c in parsed.claims if c.subject == target}
+
+
+def test_evidence_overrides_change_the_evaluation_pipeline_only(checkpoints, monkeypatch, tmp_path):
+    seen = _prompts(monkeypatch)
+    default = evaluate(checkpoints["in-context"], **EVAL)
+    located = list(seen)
+    seen.clear()
+    overrides = {"detector_dropout": 1.0, "cascade": "detector"}
+    dropped = evaluate(checkpoints["in-context"], evidence_overrides=overrides, out=tmp_path, **EVAL)
+    abstained = list(seen)
+    assert [r["seed"] for r in dropped["episodes"]] == [r["seed"] for r in default["episodes"]] == [500, 501, 502]
+    # the same scenes (seeded), other evidence
+    assert [(i, n) for i, _, n in abstained[:1]] == [(i, n) for i, _, n in located[:1]]
+    keyframes = [(c, n) for _, c, n in located if c]
+    # located: the target gets claims (positions, relations), never "not located"
+    assert keyframes and all(_target_claims(c, n) and "unlocated" not in _target_claims(c, n) for c, n in keyframes)
+    keyframes = [(c, n) for _, c, n in abstained if c]
+    assert keyframes and all(_target_claims(c, n) == {"unlocated"} for c, n in keyframes)
+    # the detector never reports (dropout 1) and no VLM fallback runs (detector only)
+    assert all(r["tool_calls"]["vlm"] == 0 for r in dropped["episodes"])
+    protocol = json.loads((tmp_path / "results.json").read_text())["protocol"]
+    assert protocol["evidence_overrides"] == overrides
+    assert protocol["evidence"]["detector_dropout"] == 1.0 and protocol["evidence"]["cascade"] == "detector"
+    assert protocol["annotation"]["detector_dropout"] == 0.0  # the training record is unchanged
+    assert default["protocol"]["evidence_overrides"] == {} and default["protocol"]["evidence"]["cascade"] == "cascade"
+
+
+def test_bad_evidence_overrides(checkpoints):
+    with pytest.raises(ValueError, match=r"evidence_overrides cannot change \['decision_every', 'seed'\]: .*"
+                                         r"\['detector_dropout', 'centroid_noise_px'"):
+        evaluate(checkpoints["in-context"], evidence_overrides={"seed": 1, "decision_every": 2}, **EVAL)
+    with pytest.raises(ValueError, match=r"evidence_overrides \{'detector_dropout': 2.0\}: detector_dropout must be"):
+        evaluate(checkpoints["in-context"], evidence_overrides={"detector_dropout": 2.0}, **EVAL)
+    with pytest.raises(TypeError, match="evidence_overrides must be a mapping"):
+        evaluate(checkpoints["in-context"], evidence_overrides=[("detector_dropout", 1.0)], **EVAL)
+    for kind in ("bc", "gen-cot"):
+        message = rf"change the evidence pipeline, but the {kind} policy .* \(no pipeline runs\)"
+        with pytest.raises(ValueError, match=message):
+            evaluate(checkpoints[kind], evidence_overrides={"detector_dropout": 1.0}, **EVAL)
+
+
+def test_cli_evidence_override(checkpoints, tmp_path):
+    from talker_rl.scripts.evaluate import parse_evidence_overrides
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--policy", str(checkpoints["in-context"]), "--evidence-override", "detector_dropout=1",
+                              "--evidence-override", "cascade=detector", "--env", "testing:point", "--episodes", "1",
+                              "--max-steps", "4", "--out", str(tmp_path / "e"), "--device", "cpu"])
+    config = dataclass_from_namespace(EvalConfig, args)
+    assert config.evidence_override == ["detector_dropout=1", "cascade=detector"]
+    summary = run(config)
+    assert summary["protocol"]["evidence_overrides"] == {"detector_dropout": 1, "cascade": "detector"}
+    assert parse_evidence_overrides(["schedule=null", "single_template=true", "period=3"]) == {
+        "schedule": None, "single_template": True, "period": 3}
+    with pytest.raises(ValueError, match=r"--evidence-override 'period' is not KEY=VALUE"):
+        parse_evidence_overrides(["period"])
+    with pytest.raises(ValueError, match=r"--evidence-override sets 'period' twice"):
+        parse_evidence_overrides(["period=1", "period=2"])
+    with pytest.raises(ValueError, match=r"evidence_overrides cannot change \['backend'\]"):
+        EvalConfig(policy="x", evidence_override=["backend=hf"])
+
+
+def test_heldout_instructions_reach_the_prompts_and_keep_the_evidence(checkpoints, monkeypatch, tmp_path):
+    from talker_rl.captions import heldout_instruction
+
+    paraphrases = {heldout_instruction("pick up the red cube", k) for k in range(10)}
+    seen = _prompts(monkeypatch)
+    original = evaluate(checkpoints["in-context"], **EVAL)
+    env_prompts = list(seen)
+    seen.clear()
+    heldout = evaluate(checkpoints["in-context"], instructions="heldout", out=tmp_path, **EVAL)
+    heldout_prompts = list(seen)
+    assert {i for i, _, _ in env_prompts} == {"pick up the red cube"}
+    assert {i for i, _, _ in heldout_prompts} <= paraphrases and len({i for i, _, _ in heldout_prompts}) >= 2
+    # the parser found the same target: the first decision (episode 0's reset, the same seeded scene) reads the
+    # same caption under both instructions
+    assert heldout_prompts[0][1] == env_prompts[0][1] and env_prompts[0][1].startswith("<spatial>")
+    caption, names = heldout_prompts[0][1], heldout_prompts[0][2]
+    assert _target_claims(caption, names) and "unlocated" not in _target_claims(caption, names)
+    assert heldout["protocol"]["instructions"] == "heldout" and original["protocol"]["instructions"] == "env"
+    assert json.loads((tmp_path / "results.json").read_text())["protocol"]["instructions"] == "heldout"
+    # a policy without tools reads the paraphrases too
+    seen.clear()
+    evaluate(checkpoints["bc"], instructions="heldout", **{**EVAL, "episodes": 1})
+    assert {i for i, _, _ in seen} <= paraphrases and seen
+    with pytest.raises(ValueError, match=r"Unknown instructions 'paraphrased'. Available: \['env', 'heldout'\]"):
+        evaluate(checkpoints["bc"], instructions="paraphrased", **EVAL)
+    with pytest.raises(ValueError, match=r"Unknown instructions 'x'"):
+        EvalConfig(policy="p", instructions="x")
