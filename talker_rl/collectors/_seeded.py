@@ -157,6 +157,15 @@ def _int_spec(env):
     return Unbounded(shape=(*env.batch_size, 1), dtype=torch.int64, device=env.device)
 
 
+class _Schedule:
+    """The schedule of a :class:`ScheduledSeeds` (shared with its clones): episode index, whether it ended, step."""
+
+    __slots__ = ("index", "finished", "count")
+
+    def __init__(self) -> None:
+        self.index, self.finished, self.count = -1, True, 0
+
+
 class ScheduledSeeds(Transform):
     """Seed the base env with ``seeds[k]`` for its ``k``-th episode and tag every observation with seed and step.
 
@@ -167,7 +176,17 @@ class ScheduledSeeds(Transform):
     filler episodes, tagged ``-1``, seeded ``filler_seed + j``.
 
     Writes ``[*B, 1]`` int64 observations: :data:`SEED_TAG_KEY` (the episode's
-    seed) and :data:`STEP_TAG_KEY` (0 at the reset, +1 per step).
+    seed) and :data:`STEP_TAG_KEY` (0 at the reset, +1 per env step).
+
+    Under an action-chunk transform placed after it
+    (:class:`~talker_rl.transforms.ChunkExecution`, torchrl's ``MultiAction``)
+    the inner actions of a chunk are stepped through torchrl's shallow clone of
+    the transforms before the chunk transform, and when the episode ends
+    inside the chunk the outer step skips this transform's ``_step``. The
+    schedule therefore lives in one record shared with such clones: the end
+    of the episode is seen whichever copy stepped it, and the step tag counts
+    every env step (with per-instance counters the end was lost and the worker
+    replayed the same seed forever).
 
     Args:
         seeds (sequence of int): one seed per episode, in order (may be empty: filler only).
@@ -197,42 +216,45 @@ class ScheduledSeeds(Transform):
         self.seeds = [int(s) for s in seeds]
         self.filler_seed = int(filler_seed)
         self.seed_key, self.step_key = seed_key, step_key
-        self._index = -1
-        self._finished = True
-        self._count = 0
+        # one mutable record, not attributes: torchrl steps the inner actions of a chunk (MultiAction,
+        # ChunkExecution) through a shallow clone of the transforms before it, and skips this transform's _step
+        # when the episode ended inside the chunk; the clone shares this record, so the end is never lost
+        self._state = _Schedule()
 
     @property
     def current_seed(self) -> int:
         """The tag of the episode in progress (``-1``: filler)."""
-        return self.seeds[self._index] if 0 <= self._index < len(self.seeds) else -1
+        index = self._state.index
+        return self.seeds[index] if 0 <= index < len(self.seeds) else -1
 
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
         parent = self.parent
         if parent is None:
             raise RuntimeError("ScheduledSeeds must sit in a TransformedEnv, on the env it seeds.")
-        if self._finished:
-            self._index += 1
-            self._finished = False
+        state = self._state
+        if state.finished:
+            state.index += 1
+            state.finished = False
         seed = self.current_seed
         if seed < 0:
-            seed = self.filler_seed + self._index - len(self.seeds)
+            seed = self.filler_seed + state.index - len(self.seeds)
         parent.base_env.set_seed(seed)
-        self._count = 0
+        state.count = 0
         return tensordict
 
     def _tag(self, td: TensorDictBase, batch) -> TensorDictBase:
         td.set(self.seed_key, torch.full((*batch, 1), self.current_seed, dtype=torch.int64, device=td.device))
-        td.set(self.step_key, torch.full((*batch, 1), self._count, dtype=torch.int64, device=td.device))
+        td.set(self.step_key, torch.full((*batch, 1), self._state.count, dtype=torch.int64, device=td.device))
         return td
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._tag(tensordict_reset, tensordict_reset.batch_size)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        self._count += 1
+        self._state.count += 1
         done = next_tensordict.get(schema.DONE_KEY, None)
         if done is not None and bool(done.any()):
-            self._finished = True
+            self._state.finished = True
         return self._tag(next_tensordict, next_tensordict.batch_size)
 
     def transform_observation_spec(self, observation_spec):
@@ -407,6 +429,11 @@ class SeededCollector:
         backend (str): ``"multi"`` (default), ``"ray"`` or ``"local"``.
         policy (TensorDictModule, optional): the acting policy (sent to the
             workers); ``None`` with ``expert`` set: :class:`ExpertPolicy`.
+        policy_factory (callable, optional): a picklable callable that builds
+            the policy *in each worker* (e.g. loads a checkpoint there:
+            :func:`~talker_rl.evaluation.evaluate_on_collector`); torchrl's
+            ``policy_factory``, exclusive with ``policy``. The policy it builds
+            is trusted as is (not wrapped, not moved to ``device``).
         expert (dict, optional): run the env's scripted expert with these
             options (``{}``: its defaults) through :class:`ExpertAction`.
         transforms (callable, optional): builds each worker's transforms
@@ -427,11 +454,18 @@ class SeededCollector:
             the global start method).
         drop_keys (sequence of NestedKey): entries removed from the handed-back
             episodes (root and ``"next"``). Default: the seed tags and the expert's action.
+        exploration_type (str): the interaction type the workers run the
+            policy under (torchrl's ``exploration_type``): ``"deterministic"``
+            (default: greedy, as ``env.rollout`` outside any context; torchrl's
+            collectors would otherwise sample), ``"random"`` (sampled
+            rollouts), ``"mode"``, ``"mean"``, ``"median"``.
 
     Raises:
         ValueError: for ``workers < 1``, an unknown ``backend``, duplicate or
             no seeds, ``backend="local"`` with ``workers > 1``, ``frames_per_worker < 1``,
-            ``restarts < 0``, or neither ``policy`` nor ``expert``.
+            ``restarts < 0``, an unknown ``exploration_type``, both ``policy``
+            and ``policy_factory``, or none of ``policy``, ``policy_factory`` and ``expert``.
+        TypeError: for a ``policy_factory`` that is not callable.
         ImportError: for ``backend="ray"`` without Ray (names ``pip install talker_rl[distributed]``).
 
     Examples:
@@ -452,6 +486,7 @@ class SeededCollector:
         workers: int = 1,
         backend: Literal["local", "multi", "ray"] = "multi",
         policy=None,
+        policy_factory: Callable[[], object] | None = None,
         expert: dict | None = None,
         transforms: Callable[[], object] | None = None,
         frames_per_worker: int = 16,
@@ -463,6 +498,7 @@ class SeededCollector:
         ray_num_cpus: float = 1.0,
         mp_start_method: str = "forkserver",
         drop_keys: Sequence[NestedKey] = (SEED_TAG_KEY, STEP_TAG_KEY, EXPERT_ACTION_KEY),
+        exploration_type: str = "deterministic",
     ) -> None:
         from talker_rl._device import resolve_device
 
@@ -488,17 +524,37 @@ class SeededCollector:
             raise ValueError(f"frames_per_worker must be >= 1, got {frames_per_worker}.")
         if int(restarts) < 0:
             raise ValueError(f"restarts must be >= 0, got {restarts}.")
-        if policy is None and expert is None:
-            raise ValueError("pass policy=<a TensorDictModule> or expert={} (the env's scripted expert).")
+        if policy is not None and policy_factory is not None:
+            raise ValueError(
+                "pass policy or policy_factory, not both: policy is sent to the workers, policy_factory builds "
+                "the policy in each worker."
+            )
+        if policy_factory is not None and not callable(policy_factory):
+            raise TypeError(
+                f"policy_factory must be a callable returning the policy, got {type(policy_factory).__name__}."
+            )
+        if policy is None and policy_factory is None and expert is None:
+            raise ValueError(
+                "pass policy=<a TensorDictModule>, policy_factory=<a picklable callable building one in each "
+                "worker> or expert={} (the env's scripted expert)."
+            )
         if mp_start_method not in ("forkserver", "spawn"):
             raise ValueError(f"Unknown mp_start_method {mp_start_method!r}. Available: ['forkserver', 'spawn'].")
+        from tensordict.nn import InteractionType
+
+        names = [t.value for t in InteractionType]
+        if str(getattr(exploration_type, "value", exploration_type)) not in names:
+            raise ValueError(f"Unknown exploration_type {exploration_type!r}. Available: {names}.")
         if backend == "ray":
             check_ray()
+        # torchrl's collectors sample (RANDOM) by default; env.rollout outside any context acts greedily
+        self.exploration_type = InteractionType(str(getattr(exploration_type, "value", exploration_type)))
         self.mp_start_method = mp_start_method
         self.make_base = make_base
         self.workers = workers
         self.backend = backend
-        self.policy = ExpertPolicy() if policy is None else policy
+        self.policy_factory = policy_factory
+        self.policy = None if policy_factory is not None else (ExpertPolicy() if policy is None else policy)
         self.expert = expert
         self.transforms = transforms
         self.frames_per_worker = int(frames_per_worker)
@@ -525,12 +581,15 @@ class SeededCollector:
     def _build(self, seeds: list[int]):
         factories = self._factories(seeds)
         common = dict(frames_per_batch=self.frames_per_worker * len(factories), total_frames=-1,
-                      policy_device=self.device,
+                      policy_device=self.device, exploration_type=self.exploration_type,
                       reset_at_each_iter=False, split_trajs=False)
         # no InitTracker added behind our back (it would change the episodes' keys); a policy without weights
         # needs no device cast
         extra = {"auto_register_policy_transforms": False}
-        if not any(True for _ in self.policy.parameters()):
+        if self.policy_factory is not None:
+            # built in each worker: torchrl neither wraps it nor moves it (it places its own forwards)
+            extra.update(trust_policy=True, policy_factory=self.policy_factory)
+        elif not any(True for _ in self.policy.parameters()):
             extra["trust_policy"] = True
         if self.backend == "local":
             from torchrl.collectors import Collector
@@ -564,7 +623,10 @@ class SeededCollector:
         init.update(ignore_reinit_error=True, log_to_driver=False)
         common.pop("split_trajs")
         common["total_frames"] = 2**62  # RayCollector reads -1 literally (no batch at all)
-        return RayCollector(factories, self.policy, collector_class=Collector, sync=False, collector_kwargs=extra,
+        # RayCollector hands its own policy_factory argument to the remote collectors (None would overwrite ours)
+        factory = extra.pop("policy_factory", None)
+        return RayCollector(factories, self.policy, policy_factory=factory, collector_class=Collector, sync=False,
+                            collector_kwargs=extra,
                             ray_init_config=init, remote_configs={"num_cpus": self.ray_num_cpus, "memory": None},
                             split_trajs=False, **common)
 
@@ -596,6 +658,10 @@ class SeededCollector:
         import re
 
         text = f"{type(error).__name__}: {error}"
+        if isinstance(error, ValueError) and "Cannot close a process while it is still running" in text:
+            # torchrl found a dead worker, terminated the others and closed them 0.1 s later: on a loaded machine
+            # one is still exiting, and this error replaces its "process failed" one
+            return True
         code = re.search(r"process failed: worker \d+ \(exit code (-?\d+)\)", text)
         if code is not None:
             if int(code.group(1)) >= 0:
