@@ -8,6 +8,7 @@ purpose (noise, descriptions, dropout) for the robustness studies.
 """
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
@@ -85,6 +86,17 @@ def match_objects(query: str, names: Sequence[str]) -> list[int]:
         >>> match_objects("black bowl at the front", ["black bowl", "black bowl", "plate"])
         [0, 1]
     """
+    return list(_match_objects(str(query), tuple(str(n) for n in names)))
+
+
+@functools.lru_cache(maxsize=1024)
+def _match_objects(query: str, names: tuple[str, ...]) -> tuple[int, ...]:
+    """:func:`match_objects` of strings, cached: the oracles match the same few queries
+    against the same scene on every keyframe."""
+    return tuple(_match_objects_uncached(query, names))
+
+
+def _match_objects_uncached(query: str, names: Sequence[str]) -> list[int]:
     articles = {"the", "a", "an", "its", "their", "both"}
     words = _words(query)
     # a place qualifier ("black bowl at the front") tells instances apart, it names no object
@@ -185,38 +197,52 @@ class SimDepth:
             depth = depth[0]
         if depth.ndim != 2:
             raise ValueError(f"SimDepth: context['depth'] must be [H, W], got {depth.shape}.")
-        nan = np.isnan(depth)
-        if nan.any() and self.invalid == "raise":
+        finite = np.isfinite(depth)
+        # one pass for the common all-finite frame: no NaN, no inf, every mask below is cheaper
+        all_finite = depth.size > 0 and bool(finite.all())
+        nan = None if all_finite else np.isnan(depth)
+        if nan is not None and nan.any() and self.invalid == "raise":
             raise ValueError(
                 f"SimDepth: the metric depth holds {int(nan.sum())} NaN pixel(s) of "
                 f"{depth.size}. Fix the renderer, or pass invalid='propagate' to keep NaN "
                 f"there (the depth samplers ignore NaN pixels)."
             )
-        finite = np.isfinite(depth)
-        background = np.zeros(depth.shape, dtype=bool)
+        background = None
         segmentation = None if context is None else context.get("segmentation")
         if segmentation is not None:
             segmentation = np.asarray(segmentation)
             segmentation = segmentation[0] if segmentation.ndim == 3 else segmentation
-            if segmentation.shape == depth.shape and finite.any():
+            if segmentation.shape == depth.shape and (all_finite or finite.any()):
                 # no geom there and at the far plane (the deepest value of the image)
-                deepest = float(depth[finite].max())
+                deepest = float(depth.max() if all_finite else depth[finite].max())
                 background = (segmentation < 0) & (depth >= deepest * (1 - 1e-4))
-        scene = finite & ~background
-        if not scene.any():
+        if background is None:
             scene = finite
-        if not finite.any():
+        else:
+            scene = ~background if all_finite else finite & ~background
+            if not scene.any():
+                scene = finite
+        if not all_finite and not finite.any():
             out = np.full(depth.shape, np.nan)
             out[np.isposinf(depth)] = 0.0
             return out.astype(np.float32)
-        near = self.near if self.near is not None else float(depth[scene].min())
-        far = self.far if self.far is not None else float(depth[scene].max())
+        if self.near is None or self.far is None:
+            values = depth if scene is finite and all_finite else depth[scene]  # one copy for both
+        near = self.near if self.near is not None else float(values.min())
+        far = self.far if self.far is not None else float(values.max())
         if far <= near:
-            out = np.where(nan, np.nan, 1.0)
+            out = np.where(np.isnan(depth) if nan is None else nan, np.nan, 1.0)
         else:
             with np.errstate(invalid="ignore"):
-                out = np.clip((far - depth) / (far - near), 0.0, 1.0)
-        out = np.where(np.isposinf(depth) | (background & finite), 0.0, out)
+                out = np.subtract(far, depth)
+                out /= far - near  # in place: the same float64 quotient
+                np.clip(out, 0.0, 1.0, out=out)
+        # zero on +inf and on the background (finite there by construction when all are finite)
+        zero = None if all_finite else np.isposinf(depth)
+        if background is not None:
+            zero = background if zero is None else zero | (background & finite)
+        if zero is not None:
+            out = np.where(zero, 0.0, out)
         return out.astype(np.float32)
 
 
@@ -308,11 +334,12 @@ class SegmentationOracle:
         occluders = (patch >= 0) & (patch != instance)
         depth = context.get("depth") if context is not None else None
         if depth is not None:
-            depth = np.asarray(depth, dtype=np.float64)
+            depth = np.asarray(depth)
             depth = depth[0] if depth.ndim == 3 else depth
             if depth.shape == seg.shape:
-                own = float(np.median(depth[rows, cols]))
-                occluders &= depth[window] < own
+                # float64 of the pixels read only (not of the whole map): the same values
+                own = float(np.median(np.asarray(depth[rows, cols], dtype=np.float64)))
+                occluders &= np.asarray(depth[window], dtype=np.float64) < own
         pixels = int(rows.size)
         return pixels / (pixels + int(occluders.sum()))
 

@@ -358,10 +358,9 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
     """Simulator context of one flat row for oracle backends (only the keys present)."""
     context: dict[str, Any] = {}
     n = batch_shape.numel()
-    for name, key in keys.items():
-        if key is None:
-            continue
-        value = td.get(key, None)
+    names = [name for name, key in keys.items() if key is not None]
+    values = _get_many(td, [keys[name] for name in names])  # each parent looked up once
+    for name, value in zip(names, values):
         if value is None:
             continue
         if isinstance(value, torch.Tensor):
@@ -379,7 +378,9 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
 
 
 def _image_row(td: TensorDictBase, key: NestedKey, row: int, batch_shape) -> np.ndarray:
-    image = td.get(key)
+    image = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
+    if image is None:
+        image = td.get(key)  # TensorDict's own error for a missing key
     n = batch_shape.numel()
     if image.is_cpu and not image.requires_grad:
         # numpy's reshape / index / transpose: the same strided view, at numpy's cost
@@ -723,45 +724,55 @@ class _KeyframeToolTransform(_EvidenceTransform):
                     out[row] = strings[key][j]
             string_items.append((key, _string_stack(out, batch_shape)))
         if self.tool_slots:
-            slots = list(self.tool_slots)
-            # consecutive slots (each tool transform owns one): a basic slice, cheaper than
-            # indexing with a list, the same elements
-            cols = slice(slots[0], slots[-1] + 1) if slots == list(range(slots[0], slots[-1] + 1)) else slots
-            width = len(schema.TOOL_NAMES)
-            # counters count the whole episode (carried evidence or not); each slot is owned
-            # by one transform: the others' slots are kept as found. In numpy: [n, 3] sums,
-            # the same int64 / float32 arithmetic as torch's, without its per-op dispatch
-            bases = _get_many(prev, self._counter_keys())
-            currents = _get_many(td, self._counter_keys())
-            fresh_np = None
-            for key, delta, dtype, base, current in zip(
-                self._counter_keys(), (calls, seconds), (np.int64, np.float32), bases, currents
-            ):
-                if base is None or tuple(base.shape[td.batch_dims :]) != (width,):
-                    base = np.zeros((n, width), dtype=dtype)
-                else:
-                    base = _numpy(base).reshape(n, width).astype(dtype, copy=False)
-                    if fresh_np is None:
-                        fresh_np = _numpy(fresh)
-                    if fresh_np.any():
-                        base = np.where(fresh_np[:, None], np.zeros((), dtype=dtype), base)
-                if current is not None and tuple(current.shape[td.batch_dims :]) == (width,):
-                    value = _numpy(current).reshape(n, width).astype(dtype, copy=True)
-                    value[:, cols] = base[:, cols]
-                else:
-                    value = base.copy()
-                if delta is not None and n_kf:
-                    if every_row:
-                        value[:, cols] += _numpy(delta).astype(dtype, copy=False)
-                    else:
-                        value[_numpy(rows)[:, None], np.asarray(slots)] += _numpy(delta).astype(dtype, copy=False)
-                value = torch.from_numpy(value.reshape(*batch_shape, width))  # numpy's reshape: cheaper
-                items.append((key, value if device is None else value.to(device)))
+            items += self._counter_items(td, prev, fresh, rows, calls, seconds, n_kf, every_row)
         layout = prev is None or _same_layout(prev, td)
         _set_many(td, items, validated=layout)
         # string entries built by _string_stack ([*B, ...], no device) or carried from prev:
         # TensorDict.set stores them as they are when td has no device, so skip its validation
         return _set_many(td, string_items, validated=layout and device is None)
+
+    def _counter_items(self, td, prev, fresh, rows, calls, seconds, n_kf: int, every_row: bool) -> list:
+        """The tool counters of ``td`` (``(key, value)`` items): the previous step's
+        (zero on ``fresh`` rows) plus this step's ``calls`` / ``seconds`` in the own slots."""
+        batch_shape = td.batch_size
+        n = batch_shape.numel()
+        device = td.device
+        items = []
+        slots = list(self.tool_slots)
+        # consecutive slots (each tool transform owns one): a basic slice, cheaper than
+        # indexing with a list, the same elements
+        cols = slice(slots[0], slots[-1] + 1) if slots == list(range(slots[0], slots[-1] + 1)) else slots
+        width = len(schema.TOOL_NAMES)
+        # counters count the whole episode (carried evidence or not); each slot is owned
+        # by one transform: the others' slots are kept as found. In numpy: [n, 3] sums,
+        # the same int64 / float32 arithmetic as torch's, without its per-op dispatch
+        bases = _get_many(prev, self._counter_keys())
+        currents = _get_many(td, self._counter_keys())
+        fresh_np = None
+        for key, delta, dtype, base, current in zip(
+            self._counter_keys(), (calls, seconds), (np.int64, np.float32), bases, currents
+        ):
+            if base is None or tuple(base.shape[td.batch_dims :]) != (width,):
+                base = np.zeros((n, width), dtype=dtype)
+            else:
+                base = _numpy(base).reshape(n, width).astype(dtype, copy=False)
+                if fresh_np is None:
+                    fresh_np = _numpy(fresh)
+                if fresh_np.any():
+                    base = np.where(fresh_np[:, None], np.zeros((), dtype=dtype), base)
+            if current is not None and tuple(current.shape[td.batch_dims :]) == (width,):
+                value = _numpy(current).reshape(n, width).astype(dtype, copy=True)
+                value[:, cols] = base[:, cols]
+            else:
+                value = base.copy()
+            if delta is not None and n_kf:
+                if every_row:
+                    value[:, cols] += _numpy(delta).astype(dtype, copy=False)
+                else:
+                    value[_numpy(rows)[:, None], np.asarray(slots)] += _numpy(delta).astype(dtype, copy=False)
+            value = torch.from_numpy(value.reshape(*batch_shape, width))  # numpy's reshape: cheaper
+            items.append((key, value if device is None else value.to(device)))
+        return items
 
     # -- torchrl hooks ----------------------------------------------------------
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -940,18 +951,21 @@ def _carries(transform: Transform, next_tensordict: TensorDictBase, flags: dict 
     whether the batch has a keyframe (valid while the keyframe flag is not rewritten)."""
     if not isinstance(transform, (_KeyframeToolTransform, _DerivedEvidenceTransform)):
         return None
-    keys = transform._carry_keys()
-    if keys is None:
-        return None
     key = transform.keyframe_key
+    key = tuple(key) if type(key) is list else key
     if flags is not None and key in flags:
         any_keyframe = flags[key]
     else:
-        flag = next_tensordict.get(key, None)
-        any_keyframe = flag is None or bool(flag.any())
+        flag = _get_many(next_tensordict, (key,))[0]
+        if flag is None:
+            any_keyframe = True
+        elif type(flag) is torch.Tensor and flag.is_cpu and not flag.requires_grad:
+            any_keyframe = bool(flag.numpy().any())  # numpy: cheaper on [*B, 1]
+        else:
+            any_keyframe = bool(flag.any())
         if flags is not None:
             flags[key] = any_keyframe
-    return None if any_keyframe else keys
+    return None if any_keyframe else transform._carry_keys()
 
 
 def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -967,7 +981,9 @@ def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: Tens
     def flush(td):
         if not pending:
             return td
-        keys = [key for _, group in pending for key in group]
+        # each key once (the counters and the object slots are outputs of several
+        # transforms: the same value from the input), in the order first written
+        keys = list(dict.fromkeys(key for _, group in pending for key in group))
         values = _get_many(tensordict, keys)
         if all(value is not None for value in values):
             td = _set_many(td, zip(keys, values), validated=_same_layout(tensordict, td))

@@ -161,12 +161,14 @@ class DepthEstimation(_KeyframeToolTransform):
                     f"map must lie in [0, 1] (1 = near)."
                 )
             maps.append(torch.from_numpy(np.clip(depth, 0.0, 1.0))[None])
-        calls = torch.ones(len(maps), 1, dtype=torch.int64)
+        # one keyframe row (a single env): a view of its fresh map, not a stacked copy
+        stacked = maps[0][None] if len(maps) == 1 else torch.stack(maps)
+        calls = torch.from_numpy(np.ones((len(maps), 1), dtype=np.int64))
         return (
-            {self.out_key: torch.stack(maps)},
+            {self.out_key: stacked},
             {},
             calls,
-            torch.tensor(seconds, dtype=torch.float32)[:, None],
+            torch.from_numpy(np.array(seconds, dtype=np.float32)[:, None]),
         )
 
 

@@ -25,7 +25,11 @@ from talker_rl.transforms._base import (
     _numpy,
     _require,
     _rows,
+    _same_layout,
+    _set_many,
     _spec_shape,
+    _string_stack,
+    _check_batch,
 )
 from talker_rl.schema import (
     LOCATOR_TEXT_KEY,
@@ -116,8 +120,8 @@ class _ObjectTool(_KeyframeToolTransform):
         return self.max_objects if self.max_objects is not None else int(shape[-1])
 
     def _queries(self, td: TensorDictBase, rows: torch.Tensor, width: int) -> list[list[str]]:
-        all_rows = _flat_strings(td.get(self.queries_key), td.batch_size)
-        mask = td.get(self.mask_key, None)
+        queries, mask = _get_many(td, (self.queries_key, self.mask_key))
+        all_rows = _flat_strings(td.get(self.queries_key) if queries is None else queries, td.batch_size)
         if mask is not None:
             # Python bools once (indexing the tensor per slot cost more than the detector)
             mask = _numpy(mask).reshape(td.batch_size.numel(), -1).astype(bool).tolist()
@@ -526,6 +530,53 @@ class VLMLocator(_ObjectTool):
         n = rows.numel()
         strings = {key: [[""] * k for _ in range(n)] for key in (self.descriptions_key, self.raw_text_key)}
         return out, strings, torch.zeros(n, 1, dtype=torch.int64), torch.zeros(n, 1, dtype=torch.float32)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        out = self._step_unasked(tensordict, next_tensordict)
+        return super()._step(tensordict, next_tensordict) if out is None else out
+
+    def _step_unasked(self, prev: TensorDictBase, td: TensorDictBase) -> TensorDictBase | None:
+        """An env step where every row is a keyframe and no slot needs the VLM (the
+        cascade's common case with a good detector): what :meth:`_update` writes then
+        (the detector's values kept, the empty strings, the counters plus zero calls),
+        without its per-row work. None (the general path) otherwise, or when an input is
+        not as the detector writes it."""
+        if self.threshold is None:
+            return None  # VLM-only: every used slot asks
+        _check_batch(self, prev, td)
+        batch_shape = td.batch_size
+        n = batch_shape.numel()
+        flag = _get_many(td, (self.keyframe_key,))[0]
+        if n == 0 or (flag is not None and not (type(flag) is torch.Tensor and flag.is_cpu)):
+            return None
+        if flag is not None and not bool(_numpy(flag).reshape(n, -1).any(-1).all()):
+            return None
+        self._image(td)  # the general path's checks and errors
+        k = self._num_slots(td)
+        if self.__dict__.get("_k") != k:  # the width of the string outputs (as _fields sets it)
+            self._k = k
+        values = _get_many(td, (self.score_key, self.source_key, self.uv_key))
+        shapes = ((k,), (k,), (k, 2))
+        for value, dtype, shape in zip(values, (torch.float32, torch.int64, torch.float32), shapes):
+            if type(value) is not torch.Tensor or value.dtype is not dtype or not value.is_cpu:
+                return None
+            if tuple(value.shape[td.batch_dims :]) != shape:
+                return None
+        rows = torch.arange(n)
+        scores = _numpy(values[0]).reshape(n, k).tolist()
+        sources = _numpy(values[1]).reshape(n, k).tolist()
+        for row_queries, row_sources, row_scores in zip(self._queries(td, rows, k), sources, scores):
+            for q, source, score in zip(row_queries, row_sources, row_scores):
+                if q and self._needs(int(source), float(score)):
+                    return None
+        layout = _same_layout(prev, td)
+        fresh = torch.from_numpy(np.zeros(n, dtype=bool))
+        calls = torch.from_numpy(np.zeros((n, 1), dtype=np.int64))
+        seconds = torch.from_numpy(np.zeros((n, 1), dtype=np.float32))
+        _set_many(td, self._counter_items(td, prev, fresh, rows, calls, seconds, n, True), validated=layout)
+        empty = _string_stack([[""] * k for _ in range(n)], batch_shape)  # the shared empty entry
+        strings = [(self.descriptions_key, empty), (self.raw_text_key, empty)]
+        return _set_many(td, strings, validated=layout and td.device is None)
 
     def _compute(self, td: TensorDictBase, rows: torch.Tensor):
         batch_shape = td.batch_size

@@ -5,7 +5,7 @@ import importlib
 from collections.abc import Mapping
 from typing import Any, Literal
 
-from torchrl.envs.transforms import Compose
+from torchrl.envs.transforms import Compose, Transform
 
 from tensordict.utils import NestedKey
 
@@ -21,6 +21,17 @@ from talker_rl.transforms._relations import SpatialRelations
 from talker_rl.transforms._robustness import CentroidNoise, DetectorDropout
 
 __all__ = ["make_evidence_pipeline", "EvidencePipeline"]
+
+
+_IN_KEYS_INV = Transform.in_keys_inv  # the property (reads "_in_keys_inv" from __dict__)
+_KEEP_BATCH_SIZE = Transform.transform_env_batch_size  # returns its argument
+
+
+def _inverse_keys(transform: Transform):
+    """``transform.in_keys_inv``, read from the instance's dict unless its class overrides it."""
+    if type(transform).in_keys_inv is _IN_KEYS_INV:
+        return transform.__dict__.get("_in_keys_inv")
+    return transform.in_keys_inv
 
 
 class EvidencePipeline(Compose):
@@ -39,9 +50,16 @@ class EvidencePipeline(Compose):
     """
 
     def inv(self, tensordict):
-        if any(t.in_keys_inv for t in self.transforms):
+        if any(_inverse_keys(t) for t in self.transforms._modules.values()):
             return super().inv(tensordict)
         return tensordict
+
+    def transform_env_batch_size(self, batch_size):
+        # read twice per env step (TransformedEnv.batch_size): skip the transforms that keep it
+        for t in self.transforms._modules.values():
+            if type(t).transform_env_batch_size is not _KEEP_BATCH_SIZE:
+                batch_size = t.transform_env_batch_size(batch_size)
+        return batch_size
 
     def _step(self, tensordict, next_tensordict):
         _check_batch(self, tensordict, next_tensordict)

@@ -129,3 +129,124 @@ def test_numpy_relation_codes_match_torch():
         reference = relation_codes(torch.from_numpy(offset), torch.from_numpy(diff), pixel_dead_zone=5.0, depth_dead_zone=0.05)
         assert codes.dtype == np.int64
         np.testing.assert_array_equal(codes, reference.numpy())
+
+
+def _reference_sim_depth(depth, segmentation=None):
+    """SimDepth's rule written out plainly (per-image near / far, background at 0)."""
+    depth = np.asarray(depth, dtype=np.float64)
+    finite = np.isfinite(depth)
+    background = np.zeros(depth.shape, dtype=bool)
+    if segmentation is not None and finite.any():
+        background = (segmentation < 0) & (depth >= float(depth[finite].max()) * (1 - 1e-4))
+    scene = finite & ~background
+    if not scene.any():
+        scene = finite
+    if not finite.any():
+        out = np.full(depth.shape, np.nan)
+        out[np.isposinf(depth)] = 0.0
+        return out.astype(np.float32)
+    near, far = float(depth[scene].min()), float(depth[scene].max())
+    if far <= near:
+        out = np.where(np.isnan(depth), np.nan, 1.0)
+    else:
+        with np.errstate(invalid="ignore"):
+            out = np.clip((far - depth) / (far - near), 0.0, 1.0)
+    return np.where(np.isposinf(depth) | (background & finite), 0.0, out).astype(np.float32)
+
+
+def test_sim_depth_fast_masks_match_the_plain_rule():
+    from talker_rl.tools import SimDepth
+
+    rng = np.random.default_rng(0)
+    oracle = SimDepth(invalid="propagate")
+    for trial in range(400):
+        height, width = [(6, 5), (1, 1), (9, 4), (0, 3)][trial % 4]
+        depth = rng.uniform(0.3, 3.0, (height, width)).astype(np.float32)
+        segmentation = rng.integers(-1, 3, (height, width))
+        if trial % 5 == 1 and depth.size:
+            depth.flat[rng.integers(0, depth.size, 2)] = np.inf
+        if trial % 5 == 2 and depth.size:
+            depth.flat[rng.integers(0, depth.size, 2)] = np.nan
+        if trial % 5 == 3:
+            depth[:] = 1.5  # flat: far <= near
+        if trial % 7 == 0 and depth.size:
+            depth[segmentation < 0] = depth.max()  # the renderer's far plane behind the scene
+        if trial % 11 == 0:
+            segmentation[:] = -1
+        context = {"depth": depth} if trial % 3 == 0 else {"depth": depth[None], "segmentation": segmentation[None]}
+        expected = _reference_sim_depth(depth, None if trial % 3 == 0 else segmentation)
+        out = oracle(np.zeros((height, width, 3), np.uint8), context)
+        assert out.dtype == np.float32 and out.shape == (height, width)
+        np.testing.assert_array_equal(out, expected)
+        np.testing.assert_array_equal(np.signbit(out), np.signbit(expected))
+    z = np.array([[0.5, 1.0], [1.5, 3.0]], dtype=np.float32)  # hand-computed: (3 - z) / 2.5
+    np.testing.assert_array_equal(
+        SimDepth()(np.zeros((2, 2, 3), np.uint8), {"depth": z}), np.float32([[1.0, 0.8], [0.6, 0.0]])
+    )
+    with pytest.raises(ValueError, match="NaN pixel"):
+        SimDepth()(np.zeros((2, 2, 3), np.uint8), {"depth": np.float32([[np.nan, 1.0], [1.0, 1.0]])})
+
+
+def _leaves(td):
+    from tensordict import NonTensorData, NonTensorStack, TensorDictBase
+
+    def leaf(cls):
+        return issubclass(cls, (NonTensorData, NonTensorStack)) or not issubclass(cls, TensorDictBase)
+
+    return {key: td.get(key) for key in td.keys(True, True, is_leaf=leaf)}
+
+
+@pytest.mark.parametrize(
+    "options, num_envs",
+    [
+        ({}, 1),  # a good detector: keyframes where the VLM is never asked (its fast path)
+        ({}, 2),
+        ({"detector_threshold": 0.99}, 1),  # every used slot falls back to the VLM
+        ({"detector_dropout": 0.5, "centroid_noise_px": 2.0, "vlm_noise_px": 1.0, "decision_every": 2}, 2),
+    ],
+)
+def test_evidence_pipeline_matches_its_transforms_one_by_one(options, num_envs):
+    """EvidencePipeline's batched carrying and VLMLocator's no-call keyframe write what the
+    transforms write applied one by one by a plain Compose, through their general paths."""
+    from torchrl.envs import Compose, SerialEnv, TransformedEnv
+
+    from talker_rl.testing import PointTabletopEnv
+    from talker_rl.transforms import VLMLocator, make_evidence_pipeline
+    from talker_rl.transforms._pipeline import EvidencePipeline
+
+    def env(pipeline):
+        make = lambda: PointTabletopEnv(image_size=32, max_episode_steps=13)  # noqa: E731
+        return TransformedEnv(make() if num_envs == 1 else SerialEnv(num_envs, make), pipeline)
+
+    fast = env(make_evidence_pipeline(period=3, **options))
+    plain = list(make_evidence_pipeline(period=3, **options))
+    for transform in plain:
+        if isinstance(transform, VLMLocator):
+            transform._step_unasked = lambda prev, td: None  # its general path only
+    slow = env(Compose(*plain))
+    assert isinstance(fast.transform, EvidencePipeline) and type(slow.transform) is Compose
+    for e in (fast, slow):
+        e.set_seed(7)
+    td_fast, td_slow = fast.reset(), slow.reset()
+    generator = torch.Generator().manual_seed(0)
+    keyframes = []
+    for t in range(20):
+        action = (torch.rand(fast.action_spec.shape, generator=generator) * 2 - 1) * 0.3
+        action[..., -1] = 1.0 if (t // 5) % 2 else -1.0  # gripper changes: keyframes off the period
+        out_fast, td_fast = fast.step_and_maybe_reset(td_fast.set("action", action))
+        out_slow, td_slow = slow.step_and_maybe_reset(td_slow.set("action", action.clone()))
+        keyframes.append(bool(out_fast["next", "evidence", "keyframe"].any()))
+        for a, b in ((out_fast, out_slow), (td_fast, td_slow)):
+            leaves_a, leaves_b = _leaves(a), _leaves(b)
+            assert list(leaves_a) == list(leaves_b), t
+            for key, x in leaves_a.items():
+                y = leaves_b[key]
+                if isinstance(x, torch.Tensor):
+                    assert x.dtype == y.dtype and x.shape == y.shape, key
+                    if "tool_time" not in str(key):  # wall time: the same entries, other clocks
+                        torch.testing.assert_close(x, y, rtol=0, atol=0, equal_nan=True, msg=str(key))
+                else:
+                    assert x.tolist() == y.tolist(), key
+    assert any(keyframes) and not all(keyframes)
+    calls = out_fast["next", "evidence", "tool_calls"].reshape(-1, 3).sum(0).tolist()
+    assert calls[1] > 0 and (calls[2] > 0) == ("detector_threshold" in options or "detector_dropout" in options)
