@@ -36,12 +36,11 @@ A run resumes with the same world size exactly; with another one it
 continues from the same weights, optimizer and minibatch generator, but the
 ranks then sample other tokens.
 
-The experiment of ``docs/results/grpo.json`` (Lift, from the SFT run
-``talker-rl train-sft --demos <lift demos> --out runs/sft-lift ...``; not run
-here)::
+A full-scale run (about 20 h on a 2-core CPU; ``runs/sft-lift`` from
+``talker-rl train-sft --demos <annotated lift demos> --call-coef 0.5 ...``)::
 
     talker-rl train-grpo --init runs/sft-lift --env robosuite:Lift --out runs/grpo-lift \\
-        --iterations 50 --groups-per-iteration 4 --group-size 16 --num-envs 16 \\
+        --tool-calls --iterations 50 --groups-per-iteration 4 --group-size 16 --num-envs 16 \\
         --lr 1e-5 --beta 0.01 --clip-epsilon 0.2 --epochs 1 --batch-size 64 --temperature 1.0 \\
         --eval-episodes 100 --eval-seed 10000 --threads 2 --json
 
@@ -49,9 +48,10 @@ Each iteration plays ``4 * 16`` episodes of up to the env's horizon (Lift:
 ``max_episode_steps`` env steps each, rendered), so the collection dominates
 the wall time. Its summary's ``eval`` entry holds the fields of
 ``docs/results/grpo.json`` (``task``, ``episodes``, the ``sft`` and
-``sft_grpo`` held-out success rates, ``tool_calls_per_episode``); the
-``command`` is the line above; ``<out>/logs/curves.png`` is the
-training-dynamics figure.
+``sft_grpo`` held-out success rates, ``tool_calls_per_episode``, and the
+per-seed outcomes of both policies); ``<out>/logs/curves.png`` is the
+training-dynamics figure. The committed ``docs/results/grpo.json`` is a
+smaller run (6 iterations of 2 x 8 episodes); its file records the commands.
 
 Why not :class:`torchrl.trainers.algorithms.grpo.GRPOTrainer` (torchrl 0.14.1):
 it is the generic :class:`~torchrl.trainers.Trainer` loop (``for batch in
