@@ -398,11 +398,9 @@ def evaluate_on_collector(
     """
     from tqdm.auto import tqdm
 
-    from talker_rl._device import resolve_device
     from talker_rl.collectors import SeededCollector, check_ray
-    from talker_rl.envs import available_envs, make_env
-    from talker_rl.evaluation._checkpoint import load_policy
-    from talker_rl.evaluation._evaluate import _check_compatible, _TaskEnv, caption_mode, override_evidence
+    from talker_rl.envs import make_env
+    from talker_rl.evaluation._evaluate import _check_compatible, _prepare, _TaskEnv
     from talker_rl.evaluation._stats import format_summary_table, summarize_task
 
     start_time = time.perf_counter()
@@ -417,84 +415,22 @@ def evaluate_on_collector(
             f"backend='local' runs one env in this process, got workers={workers}; use backend='multi' "
             "(or 'ray') for several workers."
         )
-    for name, value, low in (("episodes", episodes, 1), ("wait_steps", wait_steps, 0), ("max_steps", max_steps, 0),
-                             ("replan_every", replan_every, 0)):
-        if int(value) < low:
-            raise ValueError(f"{name} must be >= {low}, got {value}.")
-    if instructions not in ("env", "heldout"):
-        raise ValueError(
-            f"Unknown instructions {instructions!r}. Available: ['env', 'heldout'] (the env's own, or the stored "
-            "held-out paraphrases)."
-        )
     if backend == "ray":
         check_ray()
-    override_evidence({}, evidence_overrides)  # unknown fields and bad values fail before the checkpoint is read
-    overrides = dict(evidence_overrides or {})
-    device = resolve_device(device, argument="device")
-    loaded = load_policy(checkpoint)
-    names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
-    if not names:
-        raise ValueError(
-            "env must be set: the checkpoint does not record its training env; pass --env NAME (see `talker-rl envs`)."
-        )
-    known = available_envs()
-    for name in names:
-        if name not in known:
-            raise ValueError(f"Unknown env name {name!r}. Available: {known}.")
-    mode = caption_mode(loaded["kind"], evidence, loaded.get("evidence"), path=loaded["path"])
-    if overrides and mode != "pipeline":
-        raise ValueError(
-            f"evidence_overrides {overrides} change the evidence pipeline, but the {loaded['kind']} policy "
-            f"{loaded['path']!r} is evaluated with caption mode {mode!r} (no pipeline runs); pass no overrides, or "
-            "evaluate an In-Context policy (trained on annotated demos)."
-        )
-    policy = loaded["policy"]
-    if int(replan_every) > policy.chunk_size:
-        raise ValueError(
-            f"replan_every={replan_every} exceeds the policy's chunk_size={policy.chunk_size}: a chunk holds only "
-            f"{policy.chunk_size} actions; use --replan-every between 1 and {policy.chunk_size} (0: the whole chunk)."
-        )
-    if temporal_ensemble is not None:
-        if not float(temporal_ensemble) >= 0:
-            raise ValueError(f"temporal_ensemble must be >= 0 (ACT's m, e.g. 0.01) or None, got {temporal_ensemble}.")
-        if int(replan_every) > 1:
-            raise ValueError(
-                f"temporal_ensemble decides every env step, but replan_every={replan_every}; pass replan_every 0 or 1."
-            )
-        if int(wait_steps) > 0:
-            raise ValueError(
-                f"temporal_ensemble starts deciding at the reset, but wait_steps={wait_steps}; pass wait_steps=0."
-            )
-    trained_size = loaded.get("image_size")
-    size = int(image_size) or (tuple(trained_size) if trained_size else 0)
-    execute = 1 if temporal_ensemble is not None else (int(replan_every) or policy.chunk_size)
-    evidence_config = None
-    if mode == "pipeline":
-        recorded = loaded["evidence"]
-        recorded = recorded.to_dict() if hasattr(recorded, "to_dict") else dict(recorded)
-        # keyframes fall on this run's decisions: the gate counts the actions executed per decision
-        evidence_config = {**override_evidence(recorded, overrides), "decision_every": execute}
+    setup = _prepare(checkpoint, env=env, episodes=episodes, wait_steps=wait_steps, max_steps=max_steps,
+                     replan_every=replan_every, temporal_ensemble=temporal_ensemble, evidence=evidence,
+                     evidence_overrides=evidence_overrides, instructions=instructions, image_size=image_size,
+                     device=device)
+    device, loaded, names, mode, policy = setup.device, setup.loaded, setup.names, setup.mode, setup.policy
+    size, execute, evidence_config = setup.size, setup.execute, setup.evidence_config
     ensemble = None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble))
-    chunk_size = policy.chunk_size
     factory = PolicyFactory(loaded["path"], caption_mode=mode,
                             execute=None if temporal_ensemble is not None else execute,
                             decision_steps=1 if temporal_ensemble is not None else None, device=device,
                             torch_threads=torch_threads)
     protocol = {
-        "episodes_per_task": int(episodes),
-        "seeds": f"{int(seed)} + i, i < {int(episodes)}",
-        "max_steps": int(max_steps),
-        "wait_steps": int(wait_steps),
-        "replan_every": execute,
-        "temporal_ensemble": None if temporal_ensemble is None else float(temporal_ensemble),
-        "chunk_size": chunk_size,
-        "caption_mode": mode,
-        "annotation": loaded.get("evidence") if mode == "pipeline" else None,
-        "evidence_overrides": overrides,
-        "instructions": instructions,
-        "evidence": evidence_config,
-        "decision_every": execute if mode == "pipeline" else None,
-        "image_size": list(size) if isinstance(size, tuple) else (size or None),
+        **setup.protocol(episodes=episodes, seed=seed, max_steps=max_steps, wait_steps=wait_steps,
+                         temporal_ensemble=temporal_ensemble, instructions=instructions),
         "collector": backend,
         "workers": int(workers),
         "device": str(device),

@@ -46,6 +46,7 @@ import functools
 import json
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -196,6 +197,110 @@ def _check_compatible(loaded: dict, env, env_name: str) -> None:
         )
 
 
+@dataclass
+class _Setup:
+    """What both evaluation paths derive from their arguments and the checkpoint (see :func:`_prepare`)."""
+
+    device: Any
+    loaded: dict
+    names: list
+    mode: str
+    overrides: dict
+    policy: Any
+    size: Any
+    execute: int
+    evidence_config: dict | None
+
+    def protocol(self, *, episodes: int, seed: int, max_steps: int, wait_steps: int, temporal_ensemble,
+                 instructions: str) -> dict:
+        """The fields of ``results["protocol"]`` that both paths share (in this order)."""
+        return {
+            "episodes_per_task": int(episodes),
+            "seeds": f"{int(seed)} + i, i < {int(episodes)}",
+            "max_steps": int(max_steps),
+            "wait_steps": int(wait_steps),
+            "replan_every": self.execute,
+            "temporal_ensemble": None if temporal_ensemble is None else float(temporal_ensemble),
+            "chunk_size": self.policy.chunk_size,
+            "caption_mode": self.mode,
+            "annotation": self.loaded.get("evidence") if self.mode == "pipeline" else None,
+            "evidence_overrides": self.overrides,
+            "instructions": instructions,
+            "evidence": self.evidence_config,
+            "decision_every": self.execute if self.mode == "pipeline" else None,
+            "image_size": list(self.size) if isinstance(self.size, tuple) else (self.size or None),
+        }
+
+
+def _prepare(checkpoint, *, env: str, episodes: int, wait_steps: int, max_steps: int, replan_every: int,
+             temporal_ensemble, evidence: str, evidence_overrides, instructions: str, image_size: int,
+             device) -> _Setup:
+    """The argument checks, the checkpoint and the evidence config shared by :func:`evaluate` and
+    :func:`~talker_rl.evaluation.evaluate_on_collector` (every ValueError their docstrings list for these)."""
+    from talker_rl._device import resolve_device
+    from talker_rl.envs import available_envs
+    from talker_rl.evaluation._checkpoint import load_policy
+
+    for name, value, low in (("episodes", episodes, 1), ("wait_steps", wait_steps, 0), ("max_steps", max_steps, 0),
+                             ("replan_every", replan_every, 0)):
+        if int(value) < low:
+            raise ValueError(f"{name} must be >= {low}, got {value}.")
+    if instructions not in ("env", "heldout"):
+        raise ValueError(
+            f"Unknown instructions {instructions!r}. Available: ['env', 'heldout'] (the env's own, or the stored "
+            "held-out paraphrases)."
+        )
+    override_evidence({}, evidence_overrides)  # unknown fields and bad values fail before the checkpoint is read
+    overrides = dict(evidence_overrides or {})
+    device = resolve_device(device, argument="device")
+    loaded = load_policy(checkpoint)
+    names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
+    if not names:
+        raise ValueError(
+            "env must be set: the checkpoint does not record its training env; pass --env NAME (see `talker-rl envs`)."
+        )
+    known = available_envs()
+    for name in names:
+        if name not in known:
+            raise ValueError(f"Unknown env name {name!r}. Available: {known}.")
+    mode = caption_mode(loaded["kind"], evidence, loaded.get("evidence"), path=loaded["path"])
+    if overrides and mode != "pipeline":
+        raise ValueError(
+            f"evidence_overrides {overrides} change the evidence pipeline, but the {loaded['kind']} policy "
+            f"{loaded['path']!r} is evaluated with caption mode {mode!r} (no pipeline runs); pass no overrides, or "
+            "evaluate an In-Context policy (trained on annotated demos)."
+        )
+    policy = loaded["policy"]
+    if int(replan_every) > policy.chunk_size:
+        raise ValueError(
+            f"replan_every={replan_every} exceeds the policy's chunk_size={policy.chunk_size}: a chunk holds only "
+            f"{policy.chunk_size} actions; use --replan-every between 1 and {policy.chunk_size} (0: the whole chunk)."
+        )
+    if temporal_ensemble is not None:
+        if not float(temporal_ensemble) >= 0:
+            raise ValueError(f"temporal_ensemble must be >= 0 (ACT's m, e.g. 0.01) or None, got {temporal_ensemble}.")
+        if int(replan_every) > 1:
+            raise ValueError(
+                f"temporal_ensemble decides every env step, but replan_every={replan_every}; pass replan_every 0 or 1."
+            )
+        if int(wait_steps) > 0:
+            raise ValueError(
+                f"temporal_ensemble starts deciding at the reset, but wait_steps={wait_steps}; pass wait_steps=0."
+            )
+    trained_size = loaded.get("image_size")
+    size = int(image_size) or (tuple(trained_size) if trained_size else 0)
+    # with the ensemble the policy decides every step and hands its whole chunk to the transform
+    execute = 1 if temporal_ensemble is not None else (int(replan_every) or policy.chunk_size)
+    evidence_config = None
+    if mode == "pipeline":
+        recorded = loaded["evidence"]
+        recorded = recorded.to_dict() if hasattr(recorded, "to_dict") else dict(recorded)
+        # keyframes fall on this run's decisions: the gate counts the actions executed per decision
+        evidence_config = {**override_evidence(recorded, overrides), "decision_every": execute}
+    return _Setup(device, loaded, names, mode, overrides, policy, size, execute, evidence_config)
+
+
+
 def evaluate(
     checkpoint: str | Path,
     *,
@@ -282,86 +387,30 @@ def evaluate(
     """
     from tqdm.auto import tqdm
 
-    from talker_rl.envs import available_envs, make_env
-    from talker_rl.evaluation._checkpoint import load_policy
+    from talker_rl.envs import make_env
     from talker_rl.evaluation._rollout import EvalPolicy, make_eval_env, run_episodes
     from talker_rl.evaluation._stats import format_summary_table, summarize_task
 
     start_time = time.perf_counter()
-    for name, value, low in (("episodes", episodes, 1), ("num_envs", num_envs, 1)):
-        if int(value) < low:
-            raise ValueError(f"{name} must be >= {low}, got {value}.")
+    if int(num_envs) < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
     if backend not in ("serial", "parallel"):
         raise ValueError(f"Unknown backend {backend!r}. Available: ['serial', 'parallel'].")
-    if instructions not in ("env", "heldout"):
-        raise ValueError(
-            f"Unknown instructions {instructions!r}. Available: ['env', 'heldout'] (the env's own, or the stored "
-            "held-out paraphrases)."
-        )
     if backend == "parallel" and int(videos) > 0 and out is not None:
         raise ValueError(
             f"videos={videos} needs backend='serial': the frames are recorded in the worker envs, which a "
             "ParallelEnv keeps in other processes. Pass videos=0, or backend='serial' (--env-backend serial)."
         )
-    from talker_rl._device import resolve_device
-
-    override_evidence({}, evidence_overrides)  # unknown fields and bad values fail before the checkpoint is read
-    overrides = dict(evidence_overrides or {})
-    device = resolve_device(device, argument="device")
-    loaded = load_policy(checkpoint)
-    names = [n.strip() for n in (env or loaded.get("env") or "").split(",") if n.strip()]
-    if not names:
-        raise ValueError(
-            "env must be set: the checkpoint does not record its training env; pass --env NAME (see `talker-rl envs`)."
-        )
-    known = available_envs()
-    for name in names:
-        if name not in known:
-            raise ValueError(f"Unknown env name {name!r}. Available: {known}.")
-    mode = caption_mode(loaded["kind"], evidence, loaded.get("evidence"), path=loaded["path"])
-    if overrides and mode != "pipeline":
-        raise ValueError(
-            f"evidence_overrides {overrides} change the evidence pipeline, but the {loaded['kind']} policy "
-            f"{loaded['path']!r} is evaluated with caption mode {mode!r} (no pipeline runs); pass no overrides, or "
-            "evaluate an In-Context policy (trained on annotated demos)."
-        )
-    policy = loaded["policy"]
-    if int(replan_every) > policy.chunk_size:
-        raise ValueError(
-            f"replan_every={replan_every} exceeds the policy's chunk_size={policy.chunk_size}: a chunk holds only "
-            f"{policy.chunk_size} actions; use --replan-every between 1 and {policy.chunk_size} (0: the whole chunk)."
-        )
-    trained_size = loaded.get("image_size")
-    size = int(image_size) or (tuple(trained_size) if trained_size else 0)
-    if temporal_ensemble is not None:
-        if not float(temporal_ensemble) >= 0:
-            raise ValueError(f"temporal_ensemble must be >= 0 (ACT's m, e.g. 0.01) or None, got {temporal_ensemble}.")
-        if int(replan_every) > 1:
-            raise ValueError(
-                f"temporal_ensemble decides every env step, but replan_every={replan_every}; pass replan_every 0 or 1."
-            )
-        if int(wait_steps) > 0:
-            raise ValueError(
-                f"temporal_ensemble starts deciding at the reset, but wait_steps={wait_steps}; pass wait_steps=0."
-            )
-    # with the ensemble the policy decides every step and hands its whole chunk to the transform
-    execute = 1 if temporal_ensemble is not None else (int(replan_every) or policy.chunk_size)
+    setup = _prepare(checkpoint, env=env, episodes=episodes, wait_steps=wait_steps, max_steps=max_steps,
+                     replan_every=replan_every, temporal_ensemble=temporal_ensemble, evidence=evidence,
+                     evidence_overrides=evidence_overrides, instructions=instructions, image_size=image_size,
+                     device=device)
+    device, loaded, names, mode, policy = setup.device, setup.loaded, setup.names, setup.mode, setup.policy
+    size, execute, evidence_config = setup.size, setup.execute, setup.evidence_config
     out = None if out is None else Path(out)
     protocol = {
-        "episodes_per_task": int(episodes),
-        "seeds": f"{int(seed)} + i, i < {int(episodes)}",
-        "max_steps": int(max_steps),
-        "wait_steps": int(wait_steps),
-        "replan_every": execute,
-        "temporal_ensemble": None if temporal_ensemble is None else float(temporal_ensemble),
-        "chunk_size": policy.chunk_size,
-        "caption_mode": mode,
-        "annotation": loaded.get("evidence") if mode == "pipeline" else None,
-        "evidence_overrides": overrides,
-        "instructions": instructions,
-        "evidence": None,
-        "decision_every": execute if mode == "pipeline" else None,
-        "image_size": list(size) if isinstance(size, tuple) else (size or None),
+        **setup.protocol(episodes=episodes, seed=seed, max_steps=max_steps, wait_steps=wait_steps,
+                         temporal_ensemble=temporal_ensemble, instructions=instructions),
         "num_envs": int(num_envs),
         "env_backend": backend,
         "device": str(device),
@@ -370,13 +419,6 @@ def evaluate(
     policy.to(device)
     wrapped = EvalPolicy(policy, caption_mode=mode, execute=None if temporal_ensemble is not None else execute,
                          decision_steps=1 if temporal_ensemble is not None else None, device=device)
-    # keyframes fall on this run's decisions: the gate counts the actions executed per decision
-    evidence_config = None
-    if mode == "pipeline":
-        recorded = loaded["evidence"]
-        recorded = recorded.to_dict() if hasattr(recorded, "to_dict") else dict(recorded)
-        evidence_config = {**override_evidence(recorded, overrides), "decision_every": execute}
-        protocol["evidence"] = evidence_config
     tasks: dict[str, dict] = {}
     records: list[dict] = []
     video_paths: list[str] = []
