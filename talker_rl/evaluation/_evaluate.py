@@ -373,7 +373,8 @@ def evaluate(
         ValueError: for a corrupt checkpoint, a checkpoint without evidence
             config (unless ``evidence="none"``), an unknown env name, a policy
             whose action dim, state dim or image size does not match the env,
-            ``replan_every`` above the policy's ``chunk_size``, ``num_envs < 1``,
+            ``replan_every`` above the policy's ``chunk_size``, ``num_envs < 1``, ``episodes < 1``,
+            negative ``wait_steps``, ``max_steps`` or ``replan_every``,
             ``evidence_overrides`` naming a field outside :data:`EVIDENCE_OVERRIDABLE`,
             holding an invalid value or given for a policy that runs no evidence
             pipeline (BC, Gen-CoT, ``evidence="none"``), an unknown

@@ -207,6 +207,9 @@ def test_policy_env_mismatch(checkpoints, tmp_path):
         evaluate(checkpoints["in-context"], replan_every=5, **EVAL)
     with pytest.raises(ValueError, match="trained without evidence"):
         evaluate(checkpoints["bc"], evidence="pipeline", **EVAL)
+    for name in ("wait_steps", "max_steps", "replan_every"):  # checked before the checkpoint is read
+        with pytest.raises(ValueError, match=f"{name} must be >= 0, got -1"):
+            evaluate(checkpoints["in-context"], **{**EVAL, name: -1})
 
 
 def test_cli_arguments_and_run(checkpoints):
