@@ -163,9 +163,13 @@ class WaitSteps(Transform):
 
     Place it right before :class:`~talker_rl.transforms.ChunkExecution`: the
     no-op steps go through the transforms before it (the evidence tools run,
-    ``StepCounter`` and ``RewardSum`` count them), as the wait step of
-    :func:`~talker_rl.evaluation.run_episodes`, and the reset hands the
-    policy the observation after the wait. Under a
+    ``StepCounter`` and ``RewardSum`` count them), and the reset hands the
+    policy the observation after the wait (:func:`~talker_rl.evaluation.make_eval_env`'s
+    ``wait_steps`` puts it there). The last no-op step restarts the decision
+    timeline of every :class:`~talker_rl.transforms.KeyframeGate` before it
+    (:meth:`~talker_rl.transforms.KeyframeGate.restart`): the policy's first
+    decision reads a keyframe of the observation after the wait, and later
+    keyframes fall on its decisions. Under a
     :class:`~talker_rl.collectors.ScheduledSeeds`, that observation's step
     tag is set to 0 (the episode's first stored row).
 
@@ -202,8 +206,15 @@ class WaitSteps(Transform):
         noop = spec.zero()
         if space is not None and hasattr(space, "low"):
             noop = noop.clamp(space.low, space.high)
+        gates = _gates(parent.transform)
         td = tensordict_reset
-        for _ in range(self.steps):
+        for step in range(self.steps):
+            if step == self.steps - 1:
+                # the policy's decisions start after the wait: the last no-op step restarts each gate's
+                # decision timeline, so the first decision is a keyframe with fresh evidence and the
+                # later keyframes fall on the policy's decisions (not on steps counted from the reset)
+                for gate in gates:
+                    td = gate.restart(td)
             td = parent.step(td.set(self.action_key, noop.clone()))
             td = parent.step_mdp(td)
             if bool(td.get(schema.DONE_KEY, torch.zeros(1, dtype=torch.bool)).any()):
@@ -213,6 +224,19 @@ class WaitSteps(Transform):
             # a ScheduledSeeds episode starts at step tag 0: the first row the collector stores follows the wait
             td.set(schema.STEP_TAG_KEY, torch.zeros_like(tag))
         return td.exclude(self.action_key)
+
+
+def _gates(transform) -> list:
+    """The :class:`~talker_rl.transforms.KeyframeGate` s in a transform (nested ``Compose`` s included)."""
+    from torchrl.envs import Compose
+
+    from talker_rl.transforms import KeyframeGate
+
+    if isinstance(transform, KeyframeGate):
+        return [transform]
+    if isinstance(transform, Compose):
+        return [gate for inner in transform.transforms for gate in _gates(inner)]
+    return []
 
 
 class _GuardedBase:

@@ -12,7 +12,8 @@ Protocol (every option is an argument of :func:`evaluate`):
       ``max_steps`` policy steps per episode (0: the env's horizon), after
       ``wait_steps`` no-op steps (zero actions clamped to the action bounds,
       not counted, as in the LIBERO protocol of OpenVLA-OFT) during which the
-      tools still run.
+      tools still run; the keyframe gate starts its decision timeline after
+      them, so the first decision reads fresh evidence.
     * The policy decides every ``replan_every`` steps (0: its whole chunk);
       the chunk is executed open loop by :class:`~talker_rl.transforms.ChunkExecution`.
     * Actions are greedy, so the same checkpoint, env and seeds give the same episodes.
@@ -441,6 +442,7 @@ def evaluate(
             if mode == "pipeline" or instructions == "heldout" else None,
             record=want_videos, backend=backend, mp_start_method=mp_start_method,
             temporal_ensemble=None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble)),
+            wait_steps=int(wait_steps),
         )
         bar = tqdm(total=int(episodes), desc=f"eval {name}", unit="episode", disable=not progress)
 
@@ -471,8 +473,7 @@ def evaluate(
         try:
             rows = run_episodes(
                 batched, workers, wrapped, seeds=[int(seed) + i for i in range(int(episodes))],
-                max_steps=horizon,
-                wait_steps=int(wait_steps), progress=lambda row: bar.update(1), on_episode=save_video,
+                max_steps=horizon, progress=lambda row: bar.update(1), on_episode=save_video,
             )
         finally:
             bar.close()

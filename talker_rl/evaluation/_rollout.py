@@ -368,8 +368,9 @@ class _EvalWorker:
     """Builds one evaluation worker env (picklable when ``make_base`` and ``evidence`` are)."""
 
     def __init__(self, make_base, evidence, record: bool, workers: list | None, fault_guard: bool = True,
-                 ensemble: tuple[int, float] | None = None) -> None:
+                 ensemble: tuple[int, float] | None = None, wait_steps: int = 0) -> None:
         self.ensemble = ensemble
+        self.wait_steps = int(wait_steps)
         self.make_base = make_base
         self.evidence = evidence
         self.record = record
@@ -391,7 +392,12 @@ class _EvalWorker:
         parts = list(self.evidence()) if self.evidence is not None else []
         if self.record:
             parts.append(StepRecorder())
-        env = TransformedEnv(base, Compose(*parts, StepCounter(), RewardSum(), ChunkExecution()))
+        parts += [StepCounter(), RewardSum()]
+        if self.wait_steps:
+            from talker_rl.evaluation._collected import WaitSteps
+
+            parts.append(WaitSteps(self.wait_steps))
+        env = TransformedEnv(base, Compose(*parts, ChunkExecution()))
         if self.ensemble is not None:
             from talker_rl.transforms import TemporalEnsembling
 
@@ -412,6 +418,7 @@ def make_eval_env(
     mp_start_method: str = "forkserver",
     fault_guard: bool = True,
     temporal_ensemble: tuple[int, float] | None = None,
+    wait_steps: int = 0,
 ):
     """A batched env of ``num_envs`` evaluation workers (see the module docstring).
 
@@ -439,6 +446,11 @@ def make_eval_env(
         temporal_ensemble (tuple, optional): ``(chunk_size, coeff)``: append a
             :class:`~talker_rl.transforms.TemporalEnsembling` after the chunk
             execution (the policy then writes its whole chunk at every step).
+        wait_steps (int): no-op steps after every reset, in the worker
+            (:class:`~talker_rl.evaluation.WaitSteps`, before the chunk
+            execution): the tools run and ``step_count`` counts them, the
+            reset returns the observation after them, and the keyframe gates
+            start their decision timeline there. Default 0.
 
     Returns:
         ``(env, workers)``: the batched env and the list of the envs its
@@ -447,7 +459,7 @@ def make_eval_env(
         ``ParallelEnv``: empty, the workers live in their processes).
 
     Raises:
-        ValueError: for ``num_envs < 1``, an unknown ``backend`` or
+        ValueError: for ``num_envs < 1``, ``wait_steps < 0``, an unknown ``backend`` or
             ``mp_start_method``, or ``record=True`` with ``backend="parallel"``.
     """
     import multiprocessing
@@ -456,6 +468,8 @@ def make_eval_env(
 
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+    if int(wait_steps) < 0:
+        raise ValueError(f"wait_steps must be >= 0, got {wait_steps}.")
     if backend not in BACKENDS:
         raise ValueError(f"Unknown backend {backend!r}. Available: {list(BACKENDS)}.")
     if backend == "parallel":
@@ -469,11 +483,11 @@ def make_eval_env(
             )
         if mp_start_method == "forkserver":
             multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))
-        return ParallelEnv(int(num_envs), _EvalWorker(make_base, evidence, False, None, fault_guard, temporal_ensemble),
-                           mp_start_method=mp_start_method), []
+        return ParallelEnv(int(num_envs), _EvalWorker(make_base, evidence, False, None, fault_guard, temporal_ensemble,
+                                                      wait_steps), mp_start_method=mp_start_method), []
     workers: list = []
     return SerialEnv(int(num_envs), _EvalWorker(make_base, evidence, record, workers, fault_guard,
-                                                    temporal_ensemble)), workers
+                                                    temporal_ensemble, wait_steps)), workers
 
 
 def _value(td: TensorDictBase, key, index):
@@ -488,7 +502,6 @@ def run_episodes(
     *,
     seeds: Sequence[int],
     max_steps: int,
-    wait_steps: int = 0,
     progress: Callable[[dict], None] | None = None,
     on_episode: Callable[[int, object], None] | None = None,
 ) -> list[dict]:
@@ -503,8 +516,6 @@ def run_episodes(
     Keyword Args:
         seeds (sequence of int): one episode per seed, in order.
         max_steps (int): policy steps per episode (the base env's horizon must allow them).
-        wait_steps (int): no-op steps after the reset (one outer step of zero
-            actions clamped to the bounds), not counted; the tools still run.
         progress (callable, optional): called with each finished episode's row.
         on_episode (callable, optional): called as ``on_episode(i, worker_env)``
             after episode ``i`` (its worker still holds its last state, e.g. a
@@ -547,14 +558,9 @@ def run_episodes(
             # actions executed per decision: the (cut) chunk length
             per_decision = min(policy.execute or chunk.shape[-2], chunk.shape[-2]) if chunk.ndim > 1 else 1
             per_decision = getattr(policy, "decision_steps", None) or per_decision
+        # steps before the first decision: make_eval_env's wait steps, played by the reset
+        waited = td.get("step_count").reshape(num_envs, -1)[:, 0].tolist()
         tick = time.perf_counter()
-        if wait_steps:
-            # the chunk spec [N, H, A] carries the base env's action bounds
-            space = env.full_action_spec[schema.ACTION_CHUNK_KEY].space
-            low, high = space.low.reshape(-1, space.low.shape[-1])[0], space.high.reshape(-1, space.high.shape[-1])[0]
-            noop = torch.zeros_like(low).clamp(low, high)
-            td.set(schema.ACTION_CHUNK_KEY, noop.expand(num_envs, int(wait_steps), *noop.shape).clone())
-            td = env.step_mdp(env.step(td))
         policy.reset_timing(num_envs)
         decisions = math.ceil(max_steps / per_decision) + 1
         trajectory = env.rollout(
@@ -571,8 +577,8 @@ def run_episodes(
                 on_episode(wave * num_envs + j, running[j])
             ends = done[j].nonzero()
             last = int(ends[0]) if len(ends) else trajectory.shape[1] - 1
-            steps = int(nxt.get("step_count")[j, last]) - int(wait_steps)
-            total_steps += steps + int(wait_steps)
+            steps = int(nxt.get("step_count")[j, last]) - int(waited[j])
+            total_steps += steps
             calls = _value(nxt, schema.TOOL_CALLS_KEY, (j, last))
             read = trajectory.get(EVIDENCE_READ_KEY)[j, : last + 1]
             made = policy.decisions[j]

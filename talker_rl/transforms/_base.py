@@ -308,6 +308,45 @@ def _set_many(td: TensorDictBase, items, *, validated: bool = False) -> TensorDi
     return td
 
 
+@functools.lru_cache(maxsize=256)
+def _group_keys(keys: tuple) -> tuple:
+    """``keys`` grouped by parent node, in first-seen order: ``((parent, (leaf, ...)), ...)``."""
+    groups: dict = {}
+    for key in keys:
+        parent, leaf = _split_key(key)
+        groups.setdefault(parent, []).append(leaf)
+    return tuple((parent, tuple(leaves)) for parent, leaves in groups.items())
+
+
+def _copy_many(source: TensorDictBase, target: TensorDictBase, keys: tuple) -> TensorDictBase | None:
+    """``_set_many(target, zip(keys, _get_many(source, keys)), validated=_same_layout(...))``
+    with one dict update per parent node: the same objects, stored as that would store
+    them. None, with nothing written, when ``source`` lacks one of the keys."""
+    groups = _group_keys(keys)
+    found = []
+    for parent, leaves in groups:
+        node = _node(source, parent)
+        if type(node) is TensorDict:
+            entries = node._tensordict
+            values = [entries.get(leaf, None) for leaf in leaves]
+        else:
+            values = [source.get((*parent, leaf) if parent else leaf, None) for leaf in leaves]
+        if any(value is None for value in values):
+            return None
+        found.append(values)
+    validated = _same_layout(source, target)
+    for (parent, leaves), values in zip(groups, found):
+        node = _node(target, parent) if validated else None
+        if node is None and validated:
+            node = _create_node(target, parent)
+        if validated and type(node) is TensorDict and not node._is_locked:
+            node._tensordict.update(zip(leaves, values))
+        else:
+            full = [(*parent, leaf) if parent else leaf for leaf in leaves]
+            _set_many(target, zip(full, values), validated=validated)
+    return target
+
+
 def _same_layout(td: TensorDictBase | None, other: TensorDictBase) -> bool:
     """Entries of ``td`` can be stored in ``other`` without validation (same batch, device)."""
     return td is not None and td.batch_size == other.batch_size and td.device == other.device
@@ -983,10 +1022,10 @@ def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: Tens
             return td
         # each key once (the counters and the object slots are outputs of several
         # transforms: the same value from the input), in the order first written
-        keys = list(dict.fromkeys(key for _, group in pending for key in group))
-        values = _get_many(tensordict, keys)
-        if all(value is not None for value in values):
-            td = _set_many(td, zip(keys, values), validated=_same_layout(tensordict, td))
+        keys = tuple(dict.fromkeys(tuple(key) if type(key) is list else key for _, group in pending for key in group))
+        copied = _copy_many(tensordict, td, keys)
+        if copied is not None:
+            td = copied
         else:  # some input lacks the state: let each transform handle it
             for transform, _ in pending:
                 td = transform._step(tensordict, td)

@@ -209,6 +209,39 @@ class KeyframeGate(_EvidenceTransform):
             _set_spec(observation_spec, key, _leaf_spec(observation_spec, (1,), torch.int64))
         return observation_spec
 
+    def restart(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``tensordict`` without the gate's state: the env step that reads it starts a new
+        decision timeline, as the first step of an episode does (a decision step, a keyframe
+        when ``initial``; the decision steps after it fall every ``decision_every`` steps).
+
+        For steps that the policy does not take, such as the no-op wait after a reset
+        (:class:`~talker_rl.evaluation.WaitSteps` calls it before the last one): the
+        policy's first decision reads the observation after the wait, and that observation
+        gets fresh evidence. Other entries, the tool counters included, are kept.
+
+        Args:
+            tensordict (TensorDictBase): the input of the next env step (not modified).
+
+        Returns:
+            A shallow copy without the four state entries.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl.envs import TransformedEnv
+            >>> from talker_rl.testing import PointTabletopEnv
+            >>> from talker_rl.transforms import KeyframeGate
+            >>> gate = KeyframeGate(period=None, decision_every=4)
+            >>> env = TransformedEnv(PointTabletopEnv(image_size=16), gate)
+            >>> td = env.reset().set("action", torch.tensor([0.0, 0.0, 0.0, -1.0]))
+            >>> td = env.step_mdp(env.step(td))  # step 1: inside the first chunk
+            >>> print(bool(td["evidence", "decision"]), int(td["evidence", "chunk_step"]))
+            False 1
+            >>> out = env.step(gate.restart(td))["next"]  # step 2 starts a new timeline
+            >>> print(bool(out["evidence", "decision"]), bool(out["evidence", "keyframe"]))
+            True True
+        """
+        return tensordict.exclude(*self._state_keys)
+
     # -- inputs (flat numpy rows: the gate runs on every env step, numpy is cheaper
     # than torch for a handful of numbers) -----------------------------------------
     def _gripper(self, td: TensorDictBase | None, required: bool) -> np.ndarray | None:

@@ -40,10 +40,10 @@ def _play(num_envs, backend, wait_steps=0):
     env, workers = make_eval_env(
         functools.partial(point_env, 8 + wait_steps), num_envs=num_envs, backend=backend,
         evidence=functools.partial(build_evidence, {"period": 2, "detector_dropout": 0.5, "seed": 3}),
+        wait_steps=wait_steps,
     )
     try:
-        rows = run_episodes(env, workers, EvalPolicy(actor, caption_mode="pipeline"), seeds=SEEDS, max_steps=8,
-                            wait_steps=wait_steps)
+        rows = run_episodes(env, workers, EvalPolicy(actor, caption_mode="pipeline"), seeds=SEEDS, max_steps=8)
     finally:
         env.close()
     assert env.is_closed
@@ -78,3 +78,31 @@ def test_parallel_wait_steps_and_bad_input():
         make_eval_env(point_env, backend="parallel", record=True)
     with pytest.raises(ValueError, match="Unknown mp_start_method 'threads'"):
         make_eval_env(point_env, backend="parallel", mp_start_method="threads")
+
+
+@pytest.mark.parametrize("wait_steps", [0, 1, 3])
+def test_wait_steps_keep_keyframes_on_the_policys_decisions(wait_steps):
+    """The gate counts decisions from the end of the wait: with chunks of 2 and a keyframe every 2nd
+    decision, decisions 0 and 2 of 4 read evidence whatever the wait (before the fix, an odd wait put
+    every keyframe between two decisions and the policy read none)."""
+    actor = TensorDictModule(lambda state: torch.tensor([0.5, 0.0, 0.0, -1.0]).expand(*state.shape[:-1], 2, 4).clone(),
+                             in_keys=[schema.STATE_KEY], out_keys=[schema.ACTION_CHUNK_KEY])
+    env, workers = make_eval_env(
+        functools.partial(point_env, 8 + wait_steps), num_envs=1,
+        evidence=functools.partial(build_evidence, {"period": 2, "decision_every": 2}),
+        wait_steps=wait_steps, record=True,
+    )
+    try:
+        rows = run_episodes(env, workers, EvalPolicy(actor, caption_mode="pipeline"), seeds=[7], max_steps=8)
+        recorder = next(t for t in workers[-1].transform if type(t).__name__ == "StepRecorder")
+        keyframes = [bool(s[schema.KEYFRAME_KEY].any()) for s in recorder.steps]
+    finally:
+        env.close()
+    (row,) = rows
+    assert row["steps"] == 8 and row["decisions"] == 4
+    assert row["decisions_with_evidence"] == 2
+    # the recorder holds each step's input observation, the wait's first: the reset frame's keyframe, then
+    # the policy's timeline from the observation after the wait (a keyframe, and one 2 decisions later)
+    assert [t for t, k in enumerate(keyframes) if k] == ([0, 4] if wait_steps == 0 else [0, wait_steps, wait_steps + 4])
+    with pytest.raises(ValueError, match=r"wait_steps must be >= 0, got -1"):
+        make_eval_env(point_env, wait_steps=-1)

@@ -357,3 +357,32 @@ def test_time_mode_equals_the_env_path():
     for key in (schema.KEYFRAME_KEY, schema.DECISION_KEY, STEPS_SINCE_KEYFRAME_KEY, schema.CHUNK_STEP_KEY,
                 schema.KEYFRAME_PENDING_KEY, DEPTH_MAP_KEY, schema.TOOL_CALLS_KEY):
         assert torch.equal(offline[key].nan_to_num(-1), online[key].nan_to_num(-1)), key
+
+
+def test_restart_starts_a_new_decision_timeline():
+    """restart() before step 6 (inside the second chunk of 4): the output of step 6 is a decision and a
+    keyframe, the next decisions fall at 10 and 14 (every 4 from there), period 2 counts from the restart."""
+    gate = KeyframeGate(period=2, on_gripper_change=False, decision_every=4)
+    env = TransformedEnv(point_env(), gate)
+    env.set_seed(0)
+    td = env.reset()
+    decision, keyframe = [bool(td["evidence", "decision"])], [bool(td["evidence", "keyframe"])]
+    for t in range(1, 19):
+        if t == 6:
+            before = td.clone()
+            restarted = gate.restart(td)
+            assert ("evidence", "chunk_step") not in restarted.keys(True) and ("evidence", "keyframe") in restarted.keys(True)
+            assert (td == before).all()  # the input is not modified
+            td = restarted
+        td = env.step_mdp(env.step(td.set("action", HOLD)))
+        decision.append(bool(td["evidence", "decision"]))
+        keyframe.append(bool(td["evidence", "keyframe"]))
+    assert [t for t, d in enumerate(decision) if d] == [0, 4, 6, 10, 14, 18]
+    assert [t for t, k in enumerate(keyframe) if k] == [0, 6, 14]
+    assert int(td["evidence", "chunk_step"]) == 0 and int(td["evidence", "steps_since_keyframe"]) == 4
+    # with initial=False the restart is a decision, not a keyframe (as an episode's first frame)
+    quiet = KeyframeGate(period=None, on_gripper_change=False, initial=False, decision_every=4)
+    env = TransformedEnv(point_env(), quiet)
+    td = env.step_mdp(env.step(env.reset().set("action", HOLD)))
+    out = env.step(quiet.restart(td).set("action", HOLD))["next"]
+    assert bool(out["evidence", "decision"]) and not bool(out["evidence", "keyframe"])
