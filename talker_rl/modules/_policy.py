@@ -187,6 +187,24 @@ def write_stored_call_log_prob(out: TensorDictBase, tensordict: TensorDictBase, 
     return out
 
 
+def write_call_token(out: TensorDictBase, call_logits: torch.Tensor, keys, *, sample: bool) -> TensorDictBase:
+    """Write a call token drawn from ``call_logits`` and its log-probability into ``out``.
+
+    Shared by :meth:`InContextVLA.forward` and
+    :meth:`talker_rl.rl.TemperatureSampling.forward` (with tempered logits):
+    sampled when ``sample`` (``InteractionType.RANDOM``), the argmax otherwise.
+    ``keys`` holds ``tool_call`` and ``tool_call_log_prob``.
+    """
+    log_probs = call_logits.float().log_softmax(-1)
+    if sample:
+        token = torch.distributions.Categorical(logits=log_probs.detach()).sample()
+    else:
+        token = call_logits.detach().argmax(-1)
+    out.set(keys.tool_call, token)
+    out.set(keys.tool_call_log_prob, log_probs.gather(-1, token.unsqueeze(-1)).squeeze(-1))
+    return out
+
+
 class InContextVLA(VLAWrapperBase):
     """In-context VLA policy (paper Eq. 3): instruction + image + evidence -> action chunk.
 
@@ -948,13 +966,8 @@ class InContextVLA(VLAWrapperBase):
         out.set(keys.tool_call_logits, call_logits)
         if not sample:
             return
-        log_probs = call_logits.float().log_softmax(-1)
-        if (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM:
-            token = torch.distributions.Categorical(logits=call_logits.detach().float()).sample()
-        else:
-            token = call_logits.detach().argmax(-1)
-        out.set(keys.tool_call, token)
-        out.set(keys.tool_call_log_prob, log_probs.gather(-1, token.unsqueeze(-1)).squeeze(-1))
+        random = (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM
+        write_call_token(out, call_logits, keys, sample=random)
 
     def log_prob(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
         """Recompute the log-probs of stored action tokens (torchrl's ``log_prob``), and of the stored call.

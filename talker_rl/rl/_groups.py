@@ -66,7 +66,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.vla import VLAWrapperBase
 
 from talker_rl import schema
-from talker_rl.modules._policy import write_stored_call_log_prob
+from talker_rl.modules._policy import write_call_token, write_stored_call_log_prob
 
 __all__ = ["TemperatureSampling", "make_group_env", "collect_groups", "EPISODE_KEYS"]
 
@@ -214,14 +214,8 @@ class TemperatureSampling(VLAWrapperBase):
         out.set(keys.tool_call_logits, call_logits)
         if logits_only or self.logits_only:
             return out
-        log_probs = call_logits.float().log_softmax(-1)
-        if (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM:
-            token = torch.distributions.Categorical(logits=log_probs.detach()).sample()
-        else:
-            token = call_logits.detach().argmax(-1)
-        out.set(keys.tool_call, token)
-        out.set(keys.tool_call_log_prob, log_probs.gather(-1, token.unsqueeze(-1)).squeeze(-1))
-        return out
+        random = (interaction_type() or self.default_interaction_type) == InteractionType.RANDOM
+        return write_call_token(out, call_logits, keys, sample=random)
 
     def log_prob(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
         """torchrl's ``log_prob`` of the stored action tokens, and of the stored call token (tempered)."""
