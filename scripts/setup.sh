@@ -21,7 +21,9 @@ PYTHON=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 # The CPU build of torch 2.13.0 first: any other spec pulls a multi-GB CUDA build.
-.venv/bin/python -m pip install -q torch==2.13.0
-.venv/bin/python -m pip install -q torch==2.13.0 -e ".[dev,hf,docs,distributed]"
+# --no-compile: Python compiles the modules it imports on first use, instead of every module of torch,
+# transformers and ray (most of which the tests never import) at install time
+.venv/bin/python -m pip install -q --no-compile torch==2.13.0
+.venv/bin/python -m pip install -q --no-compile torch==2.13.0 -e ".[dev,hf,docs,distributed]"
 .venv/bin/python -m pip check
 echo "setup: done (.venv ready)"

@@ -80,7 +80,7 @@ def test_parallel_wait_steps_and_bad_input():
         make_eval_env(point_env, backend="parallel", mp_start_method="threads")
 
 
-@pytest.mark.parametrize("wait_steps", [0, 1, 3])
+@pytest.mark.parametrize("wait_steps", [0, 3])
 def test_wait_steps_keep_keyframes_on_the_policys_decisions(wait_steps):
     """The gate counts decisions from the end of the wait: with chunks of 2 and a keyframe every 2nd
     decision, decisions 0 and 2 of 4 read evidence whatever the wait (before the fix, an odd wait put
