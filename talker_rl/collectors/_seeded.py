@@ -170,9 +170,9 @@ class ScheduledSeeds(Transform):
     """Seed the base env with ``seeds[k]`` for its ``k``-th episode and tag every observation with seed and step.
 
     Place it first (on the base env). Before a reset that follows a finished
-    episode (or the first reset) the schedule moves to the next seed; a reset
-    with no finished episode since the previous one re-uses the seed (so a
-    collector's start-up reset does not skip one). Past the last seed it plays
+    episode -- any reset after at least one step, or the first reset -- the
+    schedule moves to the next seed; a reset with no step since the previous
+    one re-uses the seed (so a collector's start-up reset does not skip one). Past the last seed it plays
     filler episodes, tagged ``-1``, seeded ``filler_seed + j``.
 
     Writes ``[*B, 1]`` int64 observations: :data:`SEED_TAG_KEY` (the episode's
@@ -192,8 +192,16 @@ class ScheduledSeeds(Transform):
         seeds (sequence of int): one seed per episode, in order (may be empty: filler only).
 
     Keyword Args:
+        env_seeds (sequence of int, optional): the seed the base env is reset
+            with for each episode, when it is not the tag itself (one per
+            entry of ``seeds``; may repeat: the ``M`` rollouts of a GRPO group
+            share an initial state, each with its own tag). Default None
+            (``env_seeds = seeds``).
         filler_seed (int): first seed of the filler episodes. Default ``2**31``.
         seed_key, step_key (NestedKey): the tag entries.
+
+    Raises:
+        ValueError: for ``env_seeds`` of another length than ``seeds``.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
@@ -208,12 +216,18 @@ class ScheduledSeeds(Transform):
         self,
         seeds: Sequence[int],
         *,
+        env_seeds: Sequence[int] | None = None,
         filler_seed: int = 2**31,
         seed_key: NestedKey = SEED_TAG_KEY,
         step_key: NestedKey = STEP_TAG_KEY,
     ) -> None:
         super().__init__(in_keys=[], out_keys=[seed_key, step_key])
         self.seeds = [int(s) for s in seeds]
+        if env_seeds is not None and len(env_seeds) != len(self.seeds):
+            raise ValueError(
+                f"env_seeds must hold one seed per episode of seeds ({len(self.seeds)}), got {len(env_seeds)}."
+            )
+        self.env_seeds = None if env_seeds is None else [int(s) for s in env_seeds]
         self.filler_seed = int(filler_seed)
         self.seed_key, self.step_key = seed_key, step_key
         # one mutable record, not attributes: torchrl steps the inner actions of a chunk (MultiAction,
@@ -232,15 +246,28 @@ class ScheduledSeeds(Transform):
         if parent is None:
             raise RuntimeError("ScheduledSeeds must sit in a TransformedEnv, on the env it seeds.")
         state = self._state
-        if state.finished:
+        # a reset after steps starts the next episode whatever ended the last one (the base env, or a transform
+        # after this one, e.g. StepCounter's truncation, whose done this transform's _step does not see)
+        if state.finished or state.count > 0:
             state.index += 1
             state.finished = False
         seed = self.current_seed
         if seed < 0:
             seed = self.filler_seed + state.index - len(self.seeds)
+        elif self.env_seeds is not None:
+            seed = self.env_seeds[state.index]
         parent.base_env.set_seed(seed)
         state.count = 0
         return tensordict
+
+    def mark_episode_start(self) -> None:
+        """Make the current step the episode's first (step tag 0), as after a reset.
+
+        :class:`~talker_rl.evaluation.WaitSteps` calls it after its no-op
+        steps inside a reset: a reset that follows only those steps still
+        re-uses the seed.
+        """
+        self._state.count = 0
 
     def _tag(self, td: TensorDictBase, batch) -> TensorDictBase:
         td.set(self.seed_key, torch.full((*batch, 1), self.current_seed, dtype=torch.int64, device=td.device))
@@ -347,9 +374,11 @@ class SeededWorkerEnv:
 
     Args:
         make_base (callable): builds the base env (picklable; called in the worker).
-        seeds (sequence of int): this worker's seeds, in order.
+        seeds (sequence of int): this worker's seeds (episode tags), in order.
 
     Keyword Args:
+        env_seeds (sequence of int, optional): the base env's seed of each of
+            them (:class:`ScheduledSeeds`). Default None: the tags themselves.
         transforms (callable, optional): builds the transforms placed after
             :class:`ScheduledSeeds` (the evidence pipeline, ...), a list or a
             ``Compose``.
@@ -373,6 +402,7 @@ class SeededWorkerEnv:
         make_base: Callable[[], object],
         seeds: Sequence[int],
         *,
+        env_seeds: Sequence[int] | None = None,
         transforms: Callable[[], object] | None = None,
         expert: dict | None = None,
         render_threads: int = 0,
@@ -380,6 +410,7 @@ class SeededWorkerEnv:
     ) -> None:
         self.make_base = make_base
         self.seeds = [int(s) for s in seeds]
+        self.env_seeds = None if env_seeds is None else [int(s) for s in env_seeds]
         self.transforms = transforms
         self.expert = None if expert is None else dict(expert)
         self.render_threads = int(render_threads)
@@ -394,7 +425,7 @@ class SeededWorkerEnv:
         if self.torch_threads:
             torch.set_num_threads(self.torch_threads)
         base = self.make_base()
-        parts = [ScheduledSeeds(self.seeds)]
+        parts = [ScheduledSeeds(self.seeds, env_seeds=self.env_seeds)]
         if self.transforms is not None:
             parts += list(self.transforms())
         if self.expert is not None:
@@ -422,9 +453,16 @@ class SeededCollector:
     Args:
         make_base (callable): builds one base env (picklable for ``"multi"`` /
             ``"ray"``: it is called in each worker).
-        seeds (sequence of int): the episodes, one per seed (distinct).
+        seeds (sequence of int): the episodes, one per seed (distinct): each
+            episode's tag and, unless ``env_seeds`` says otherwise, the seed
+            of its env.
 
     Keyword Args:
+        env_seeds (sequence of int, optional): one env seed per entry of
+            ``seeds`` when the tags are episode ids rather than env seeds
+            (may repeat: several sampled episodes from one initial state, as
+            the GRPO groups of :func:`~talker_rl.rl.collect_groups_on_collector`).
+            Default None (each episode's env is seeded with its tag).
         workers (int): worker envs. Default 1.
         backend (str): ``"multi"`` (default), ``"ray"`` or ``"local"``.
         policy (TensorDictModule, optional): the acting policy (sent to the
@@ -462,7 +500,7 @@ class SeededCollector:
 
     Raises:
         ValueError: for ``workers < 1``, an unknown ``backend``, duplicate or
-            no seeds, ``backend="local"`` with ``workers > 1``, ``frames_per_worker < 1``,
+            no seeds, ``env_seeds`` of another length or with a negative seed, ``backend="local"`` with ``workers > 1``, ``frames_per_worker < 1``,
             ``restarts < 0``, an unknown ``exploration_type``, both ``policy``
             and ``policy_factory``, or none of ``policy``, ``policy_factory`` and ``expert``.
         TypeError: for a ``policy_factory`` that is not callable.
@@ -483,6 +521,7 @@ class SeededCollector:
         make_base: Callable[[], object],
         seeds: Sequence[int],
         *,
+        env_seeds: Sequence[int] | None = None,
         workers: int = 1,
         backend: Literal["local", "multi", "ray"] = "multi",
         policy=None,
@@ -520,6 +559,16 @@ class SeededCollector:
             raise ValueError(f"seeds must be distinct (an episode is keyed by its seed), got {self.seeds}.")
         if min(self.seeds) < 0:
             raise ValueError(f"seeds must be >= 0 (-1 tags filler episodes), got {min(self.seeds)}.")
+        if env_seeds is not None:
+            env_seeds = [int(s) for s in env_seeds]
+            if len(env_seeds) != len(self.seeds):
+                raise ValueError(
+                    f"env_seeds must hold one env seed per entry of seeds ({len(self.seeds)}), got {len(env_seeds)}."
+                )
+            if min(env_seeds) < 0:
+                raise ValueError(f"env_seeds must be >= 0, got {min(env_seeds)}.")
+        #: the env seed of each episode tag (None: the tag itself)
+        self.env_seeds = None if env_seeds is None else dict(zip(self.seeds, env_seeds))
         if int(frames_per_worker) < 1:
             raise ValueError(f"frames_per_worker must be >= 1, got {frames_per_worker}.")
         if int(restarts) < 0:
@@ -574,6 +623,7 @@ class SeededCollector:
     def _factories(self, seeds: list[int]) -> list[SeededWorkerEnv]:
         return [
             SeededWorkerEnv(self.make_base, part, transforms=self.transforms, expert=self.expert,
+                            env_seeds=None if self.env_seeds is None else [self.env_seeds[s] for s in part],
                             render_threads=self.render_threads, torch_threads=self.torch_threads)
             for part in worker_seeds(seeds, min(self.workers, len(seeds)))
         ]

@@ -223,20 +223,34 @@ class WaitSteps(Transform):
         if tag is not None:
             # a ScheduledSeeds episode starts at step tag 0: the first row the collector stores follows the wait
             td.set(schema.STEP_TAG_KEY, torch.zeros_like(tag))
+        for schedule in _schedules(parent.transform):
+            schedule.mark_episode_start()  # the wait is part of the reset, not steps of the episode
         return td.exclude(self.action_key)
 
 
-def _gates(transform) -> list:
-    """The :class:`~talker_rl.transforms.KeyframeGate` s in a transform (nested ``Compose`` s included)."""
+def _instances(transform, cls) -> list:
+    """The instances of ``cls`` in a transform (nested ``Compose`` s included), in order."""
     from torchrl.envs import Compose
 
-    from talker_rl.transforms import KeyframeGate
-
-    if isinstance(transform, KeyframeGate):
+    if isinstance(transform, cls):
         return [transform]
     if isinstance(transform, Compose):
-        return [gate for inner in transform.transforms for gate in _gates(inner)]
+        return [found for inner in transform.transforms for found in _instances(inner, cls)]
     return []
+
+
+def _gates(transform) -> list:
+    """The :class:`~talker_rl.transforms.KeyframeGate` s in a transform."""
+    from talker_rl.transforms import KeyframeGate
+
+    return _instances(transform, KeyframeGate)
+
+
+def _schedules(transform) -> list:
+    """The :class:`~talker_rl.collectors.ScheduledSeeds` in a transform."""
+    from talker_rl.collectors import ScheduledSeeds
+
+    return _instances(transform, ScheduledSeeds)
 
 
 class _GuardedBase:

@@ -26,7 +26,12 @@ behaviour log-probs, the chunk steps that were not executed
 (``action_is_pad``: the episode ended inside the chunk), the group id and the
 trajectory id.
 
-Why ``env.rollout`` and not a :class:`torchrl.collectors.Collector`
+:func:`collect_groups_on_collector` plays the same groups on torchrl's
+collectors instead (worker processes or Ray actors, see its docstring): it
+tags each rollout with its trajectory id and assembles the groups from the
+collector's batches, which the wave structure below does not need.
+
+Why ``env.rollout`` for the batched path and not a :class:`torchrl.collectors.Collector`
 (torchrl 0.14.1): a collector resets every sub-env as soon as its episode
 ends (``reset_when_done=False`` raises) and yields either ``frames_per_batch``
 frames or the first ``trajs_per_batch`` trajectories to *complete*. A group
@@ -58,7 +63,7 @@ from typing import Literal
 
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
-from tensordict.nn import InteractionType
+from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
@@ -67,8 +72,9 @@ from torchrl.modules.vla import VLAWrapperBase
 
 from talker_rl import schema
 from talker_rl.modules._policy import write_call_token, write_stored_call_log_prob
+from talker_rl.transforms._base import mix_seed
 
-__all__ = ["TemperatureSampling", "make_group_env", "collect_groups", "EPISODE_KEYS"]
+__all__ = ["TemperatureSampling", "make_group_env", "collect_groups", "collect_groups_on_collector", "EPISODE_KEYS"]
 
 #: Keys of the per-episode TensorDict returned by :func:`collect_groups` (each ``[N]``).
 EPISODE_KEYS = ("group_id", "traj_id", "seed", "reward", "success", "format_ok", "decisions", "steps", "tool_calls")
@@ -228,23 +234,22 @@ class TemperatureSampling(VLAWrapperBase):
         return write_stored_call_log_prob(out, tensordict, call_logits, self._tensor_keys)
 
 
-class _GroupWorker:
-    """Builds one worker env of :func:`make_group_env` (picklable when ``make_base`` and ``evidence`` are)."""
+class _GroupTransforms:
+    """Builds the transforms of one group worker (picklable when ``evidence`` is): evidence, step counter,
+    reward, running reward sum, chunk execution -- the same for the batched envs and the collector workers."""
 
     def __init__(
-        self, make_base, evidence, max_steps: int, execute, success_weight: float, format_weight: float,
-        tool_calls: bool = False,
+        self, evidence, max_steps: int, execute, success_weight: float, format_weight: float, tool_calls: bool = False,
     ):
         self.tool_calls = bool(tool_calls)
-        self.make_base = make_base
         self.evidence = evidence
         self.max_steps = int(max_steps)
         self.execute = execute
         self.success_weight = float(success_weight)
         self.format_weight = float(format_weight)
 
-    def __call__(self):
-        from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
+    def __call__(self) -> list:
+        from torchrl.envs import RewardSum, StepCounter
 
         from talker_rl.modules import ToolCallRecord
         from talker_rl.transforms import ChunkExecution, SparseTaskReward
@@ -252,20 +257,30 @@ class _GroupWorker:
         parts = list(self.evidence()) if self.evidence is not None else []
         if self.tool_calls:
             parts.append(ToolCallRecord())  # the policy's parse flag, for the reward's format term
-        return TransformedEnv(
-            self.make_base(),
-            Compose(
-                *parts,
-                StepCounter(max_steps=self.max_steps),
-                # the reward runs on every env step, before the chunk: when an episode ends inside a chunk,
-                # MultiAction skips the outer step and every transform after it, and the outer step carries
-                # the observations of the last executed step but not its reward -- hence the running sum,
-                # an observation (torchrl's RewardSum), from which collect_groups reads each decision's reward
-                SparseTaskReward(success_weight=self.success_weight, format_weight=self.format_weight),
-                RewardSum(in_keys=[schema.REWARD_KEY], out_keys=[schema.EPISODE_REWARD_KEY]),
-                ChunkExecution(execute=self.execute),
-            ),
-        )
+        return [
+            *parts,
+            StepCounter(max_steps=self.max_steps),
+            # the reward runs on every env step, before the chunk: when an episode ends inside a chunk,
+            # MultiAction skips the outer step and every transform after it, and the outer step carries
+            # the observations of the last executed step but not its reward -- hence the running sum,
+            # an observation (torchrl's RewardSum), from which collect_groups reads each decision's reward
+            SparseTaskReward(success_weight=self.success_weight, format_weight=self.format_weight),
+            RewardSum(in_keys=[schema.REWARD_KEY], out_keys=[schema.EPISODE_REWARD_KEY]),
+            ChunkExecution(execute=self.execute),
+        ]
+
+
+class _GroupWorker:
+    """Builds one worker env of :func:`make_group_env` (picklable when ``make_base`` and ``evidence`` are)."""
+
+    def __init__(self, make_base, transforms: _GroupTransforms):
+        self.make_base = make_base
+        self.transforms = transforms
+
+    def __call__(self):
+        from torchrl.envs import Compose, TransformedEnv
+
+        return TransformedEnv(self.make_base(), Compose(*self.transforms()))
 
 
 def make_group_env(
@@ -325,7 +340,9 @@ def make_group_env(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
     if backend not in ("serial", "parallel"):
         raise ValueError(f"Unknown backend {backend!r}. Available: ['serial', 'parallel'].")
-    worker = _GroupWorker(make_base, evidence, max_steps, execute, success_weight, format_weight, tool_calls)
+    worker = _GroupWorker(
+        make_base, _GroupTransforms(evidence, max_steps, execute, success_weight, format_weight, tool_calls)
+    )
     if backend == "parallel":
         return ParallelEnv(int(num_envs), worker, mp_start_method=mp_start_method)
     return SerialEnv(int(num_envs), worker)
@@ -335,6 +352,22 @@ def _first_done(done: torch.Tensor) -> torch.Tensor:
     """Index of the first done step of each row of ``done`` ``[N, T]`` (``T`` when never done)."""
     steps = torch.arange(done.shape[1]).expand_as(done)
     return torch.where(done, steps, torch.full_like(steps, done.shape[1])).min(-1).values
+
+
+def _check_groups(group_size, seeds, max_steps) -> tuple[int, list[int]]:
+    """The arguments both group collections share, checked: ``(group_size, seeds)`` as ints."""
+    group_size = int(group_size)
+    if group_size < 2:
+        raise ValueError(
+            f"group_size must be >= 2 for a group-relative advantage, got {group_size}. "
+            "Sample M >= 2 rollouts per initial state (the paper uses M=16)."
+        )
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds is empty: pass one seed per group.")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+    return group_size, seeds
 
 
 def collect_groups(
@@ -420,17 +453,7 @@ def collect_groups(
         >>> decisions["vla_action", "tokens"].shape, decisions["action_is_pad"][2].tolist()
         (torch.Size([12, 2, 4]), [False, True])
     """
-    group_size = int(group_size)
-    if group_size < 2:
-        raise ValueError(
-            f"group_size must be >= 2 for a group-relative advantage, got {group_size}. "
-            "Sample M >= 2 rollouts per initial state (the paper uses M=16)."
-        )
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ValueError("seeds is empty: pass one seed per group.")
-    if int(max_steps) < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+    group_size, seeds = _check_groups(group_size, seeds, max_steps)
     own_env = not isinstance(env, EnvBase)
     if own_env:
         env = make_group_env(
@@ -476,17 +499,189 @@ def collect_groups(
     return torch.cat(rows), torch.cat(episodes)
 
 
-def _split(trajectory, wave_seeds, group_size, first_group, policy, keep_keys):
-    """Decision rows and episode statistics of one wave ``[n, T]``."""
+class _EpisodeSeededSampling(TensorDictModuleBase):
+    """Runs ``policy`` with torch's random stream seeded from (``seed``, episode tag, step tag) of its input.
+
+    In a collector worker the policy's random draws would follow the worker's
+    own stream, so a rollout would depend on which worker played it and on
+    what that worker played before. Here each decision draws from
+    ``torch.manual_seed(mix_seed(seed, tags, steps))`` inside
+    ``torch.random.fork_rng`` (the caller's stream is left as it was): a
+    rollout is a function of its episode tag alone, whatever the worker count.
+    The rows of a batched input are drawn jointly from one seed of all their
+    tags (one env per collector worker: one row).
+    """
+
+    def __init__(self, policy, *, seed: int = 0, tag_key: NestedKey = schema.SEED_TAG_KEY,
+                 step_key: NestedKey = schema.STEP_TAG_KEY) -> None:
+        super().__init__()
+        self.policy = policy
+        self.seed = int(seed)
+        self.tag_key, self.step_key = tag_key, step_key
+        self.in_keys = [*getattr(policy, "in_keys", []), tag_key, step_key]
+        self.out_keys = list(getattr(policy, "out_keys", []))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tags, steps = tensordict.get(self.tag_key, None), tensordict.get(self.step_key, None)
+        if tags is None or steps is None:
+            raise KeyError(
+                f"_EpisodeSeededSampling: the input has no episode tag {self.tag_key!r} / step tag {self.step_key!r}; "
+                "run it behind talker_rl.collectors.ScheduledSeeds (the SeededCollector's workers)."
+            )
+        seed = mix_seed(self.seed, tags.reshape(-1).long(), steps.reshape(-1).long())
+        cuda = sorted({p.device.index or 0 for p in self.policy.parameters() if p.device.type == "cuda"})
+        with torch.random.fork_rng(devices=cuda):
+            torch.manual_seed(seed)
+            return self.policy(tensordict)
+
+
+def collect_groups_on_collector(
+    policy,
+    make_base: Callable[[], EnvBase],
+    *,
+    seeds: Sequence[int],
+    group_size: int,
+    max_steps: int,
+    evidence: Callable[[], object] | None = None,
+    execute: int | None = None,
+    success_weight: float = 1.0,
+    format_weight: float = 0.1,
+    group_offset: int = 0,
+    keep_keys: Sequence[NestedKey] = (),
+    workers: int = 1,
+    backend: Literal["local", "multi", "ray"] = "multi",
+    sample_seed: int = 0,
+    frames_per_worker: int = 16,
+    render_threads: int = 1,
+    torch_threads: int = 1,
+    restarts: int = 0,
+    ray_address: str | None = None,
+    device: str | torch.device = "cpu",
+) -> tuple[TensorDictBase, TensorDictBase]:
+    """:func:`collect_groups` on torchrl's collectors: the group rollouts in ``workers`` worker processes.
+
+    The ``len(seeds) * group_size`` rollouts are the episodes of a
+    :class:`~talker_rl.collectors.SeededCollector` (``backend="multi"``:
+    :class:`~torchrl.collectors.MultiSyncCollector`; ``"ray"``:
+    :class:`~torchrl.collectors.distributed.RayCollector`; ``"local"``: one
+    :class:`~torchrl.collectors.Collector` in this process). Rollout ``m`` of
+    group ``g`` is the episode tagged with its trajectory id
+    ``(group_offset + g) * group_size + m``, whose env is reset with
+    ``seeds[g]`` (:class:`~talker_rl.collectors.ScheduledSeeds` ``env_seeds``):
+    the ``M`` rollouts of a group start from one initial state whichever
+    worker plays them. Each worker env holds the transforms of
+    :func:`make_group_env` (evidence, ``StepCounter(max_steps)``, the sparse
+    reward, the running reward sum, chunk execution); the collector's
+    auto-reset is harmless, because episodes are assembled by tag and the
+    call returns only once every rollout of every group has ended, all under
+    the policy the call was given (one policy version per call: the
+    collector is built for the call and shut down after it).
+
+    Sampling: the policy runs under ``InteractionType.RANDOM`` in the
+    workers, each decision's draws seeded from (``sample_seed``, trajectory
+    id, env step), so the rollouts -- tokens, log-probs, rewards -- are the
+    same for any ``workers`` and ``backend`` (a function of the seeds, the
+    ids and the weights), and the ``M`` rollouts of a group differ by their
+    ids. The batched path of :func:`collect_groups` draws from this
+    process's stream instead: the two paths give the same groups in
+    distribution, the same episodes only for a greedy policy.
+
+    Args:
+        policy (TensorDictModule): as for :func:`collect_groups` (e.g. a
+            :class:`TemperatureSampling`); sent to the workers (picklable).
+        make_base (callable): builds one base env, in each worker (picklable).
+
+    Keyword Args:
+        seeds, group_size, max_steps, evidence, execute, success_weight,
+        format_weight, group_offset, keep_keys: as for :func:`collect_groups`.
+        workers (int): worker envs. Default 1.
+        backend (str): ``"multi"`` (default), ``"ray"`` or ``"local"``.
+        sample_seed (int): mixed into every decision's sampling seed. Default 0.
+        frames_per_worker, render_threads, torch_threads, restarts,
+        ray_address, device: of the :class:`~talker_rl.collectors.SeededCollector`.
+
+    Returns:
+        ``(decisions, episodes)``, as :func:`collect_groups` (episodes in
+        trajectory-id order).
+
+    Raises:
+        ValueError: for ``group_size < 2``, no seed, a negative seed or
+            ``group_offset``, ``max_steps < 1``, a policy that writes no
+            tokens or log-probs; the collector's errors (``workers``,
+            ``backend``, ...).
+        talker_rl.collectors.WorkerDiedError: a worker died and ``restarts`` are spent.
+
+    Examples:
+        >>> import functools
+        >>> from torchrl.data.vla import UniformActionTokenizer
+        >>> from talker_rl.envs import make_env
+        >>> class Table(VLAWrapperBase):  # uniform logits, whatever the observation
+        ...     def __init__(self):
+        ...         super().__init__(None, action_dim=4, chunk_size=2, action_head="tokens", vocab_size=4,
+        ...                          action_tokenizer=UniformActionTokenizer(4, low=-1.0, high=1.0, action_dim=4),
+        ...                          output_mode="both", log_probs_mode="token")
+        ...         self.table = torch.nn.Parameter(torch.zeros(2, 4, 4))
+        ...     def _predict_logits(self, td):
+        ...         return self.table.expand(*td.batch_size, 2, 4, 4)
+        >>> make = functools.partial(make_env, "testing:point", image_size=16)
+        >>> decisions, episodes = collect_groups_on_collector(Table(), make, seeds=[7, 8], group_size=2, max_steps=5,
+        ...                                                   backend="local")
+        >>> episodes["group_id"].tolist(), episodes["seed"].tolist(), episodes["decisions"].tolist()
+        ([0, 0, 1, 1], [7, 7, 8, 8], [3, 3, 3, 3])
+        >>> again, _ = collect_groups_on_collector(Table(), make, seeds=[7, 8], group_size=2, max_steps=5,
+        ...                                        backend="local")
+        >>> bool((again["vla_action", "tokens"] == decisions["vla_action", "tokens"]).all())  # seeded draws
+        True
+    """
+    from talker_rl.collectors import SeededCollector
+
+    group_size, seeds = _check_groups(group_size, seeds, max_steps)
+    if min(seeds) < 0 or int(group_offset) < 0:
+        raise ValueError(f"seeds and group_offset must be >= 0, got seeds={seeds}, group_offset={group_offset}.")
+    first = int(group_offset)
+    ids = [(first + g) * group_size + m for g in range(len(seeds)) for m in range(group_size)]
+    env_seeds = [seeds[g] for g in range(len(seeds)) for _ in range(group_size)]
+    transforms = _GroupTransforms(
+        evidence, max_steps, execute, success_weight, format_weight,
+        tool_calls=getattr(policy, "parsed_key", None) is not None,  # a ToolCallingPolicy writes parse flags
+    )
+    collector = SeededCollector(
+        make_base, ids, env_seeds=env_seeds, workers=workers, backend=backend,
+        policy=_EpisodeSeededSampling(policy, seed=sample_seed), transforms=transforms,
+        exploration_type="random", frames_per_worker=frames_per_worker, render_threads=render_threads,
+        torch_threads=torch_threads, restarts=restarts, ray_address=ray_address, device=device,
+    )
+    with torch.no_grad(), collector:
+        played = collector.collect()
+    rows, stats = [], []
+    _check_tokens(next(iter(played.values())), policy)
+    for traj, episode in played.items():
+        group = traj // group_size
+        row, stat = _episode(episode, group, traj, seeds[group - first], policy, keep_keys)
+        rows.append(row)
+        stats.append(stat)
+    return torch.cat(rows), _episode_table(stats)
+
+
+def _policy_keys(policy) -> tuple:
     keys = getattr(policy, "tensor_keys", None)
     tokens_key = keys.action_tokens if keys is not None else schema.ACTION_TOKENS_KEY
     log_probs_key = keys.log_probs if keys is not None else schema.ACTION_LOG_PROBS_KEY
-    for key, what in ((tokens_key, "tokens"), (log_probs_key, "log-probs")):
+    return tokens_key, log_probs_key
+
+
+def _check_tokens(trajectory, policy) -> None:
+    for key, what in zip(_policy_keys(policy), ("tokens", "log-probs")):
         if trajectory.get(key, None) is None:
             raise ValueError(
                 f"the policy wrote no action {what} at {key!r}; use a token policy that samples under "
                 "InteractionType.RANDOM (e.g. TemperatureSampling(InContextVLA))."
             )
+
+
+def _split(trajectory, wave_seeds, group_size, first_group, policy, keep_keys):
+    """Decision rows and episode statistics of one wave ``[n, T]``."""
+    _check_tokens(trajectory, policy)
     nxt = trajectory.get("next")
     n, length = trajectory.shape[:2]
     done = nxt.get(schema.DONE_KEY).reshape(n, length, -1).any(-1)
@@ -497,53 +692,65 @@ def _split(trajectory, wave_seeds, group_size, first_group, policy, keep_keys):
             f"episodes of workers {bad} did not end within {length} decisions; max_steps must bound the episode "
             "(make_group_env's StepCounter(max_steps) truncates it at max_steps env steps)."
         )
-    tokens = trajectory.get(tokens_key)
-    horizon = tokens.shape[-2]
-    executed = (nxt.get("step_count") - trajectory.get("step_count")).reshape(n, length, 1)
-    pad = torch.arange(horizon).expand(n, length, horizon) >= executed
+    rows, stats = [], []
+    for j in range(n):
+        group = first_group + j // group_size
+        row, stat = _episode(trajectory[j, : int(last[j]) + 1], group, group * group_size + j % group_size,
+                             wave_seeds[j // group_size], policy, keep_keys)
+        rows.append(row)
+        stats.append(stat)
+    return rows, _episode_table(stats)
+
+
+def _episode(trajectory, group: int, traj: int, seed: int, policy, keep_keys):
+    """The decision rows ``[T]`` and the statistics of one finished episode ``trajectory`` ``[T]`` (its last
+    decision ends it)."""
+    tokens_key, log_probs_key = _policy_keys(policy)
+    nxt = trajectory.get("next")
+    end = trajectory.shape[0]
+    done = nxt.get(schema.DONE_KEY).reshape(end, -1).any(-1)
+    horizon = trajectory.get(tokens_key).shape[-2]
+    executed = (nxt.get("step_count") - trajectory.get("step_count")).reshape(end, 1)
+    pad = torch.arange(horizon).expand(end, horizon) >= executed
     running = nxt.get(schema.EPISODE_REWARD_KEY, None)
     if running is not None:
         # each decision's reward: the growth of the episode's running reward over its env steps
-        running = running.reshape(n, length, -1)[..., :1].float()
-        reward = running - torch.cat([torch.zeros_like(running[:, :1]), running[:, :-1]], 1)
+        running = running.reshape(end, -1)[..., :1].float()
+        reward = running - torch.cat([torch.zeros_like(running[:1]), running[:-1]], 0)
     else:  # an env without the running sum: the outer steps' own rewards
-        reward = nxt.get(schema.REWARD_KEY).reshape(n, length, -1)[..., :1].float()
+        reward = nxt.get(schema.REWARD_KEY).reshape(end, -1)[..., :1].float()
     # a ToolCallingPolicy names what a stored decision needs (the caption it read, the call token and log-prob)
     replay = getattr(policy, "replay_keys", ())
     in_keys = [k for k in (*getattr(policy, "in_keys", []), *replay) if trajectory.get(k, None) is not None]
-    selected = {tokens_key, log_probs_key, *in_keys, *keep_keys}
-    rows, stats = [], {k: [] for k in EPISODE_KEYS}
+    row = trajectory.select(tokens_key, log_probs_key, *in_keys, *keep_keys)
+    total = reward.sum()
+    row.set(schema.ACTION_IS_PAD_KEY, pad)
+    row.set(schema.GROUP_ID_KEY, torch.full((end, 1), group, dtype=torch.int64))
+    row.set(schema.TRAJ_IDS_KEY, torch.full((end,), traj, dtype=torch.int64))
+    row.set(("next", schema.REWARD_KEY), reward)
+    row.set(("next", schema.DONE_KEY), done.unsqueeze(-1))
+    row.set((schema.GRPO_KEY, "episode_reward"), total.expand(end, 1).clone())
     # tools run by the policy's calls (written at each decision), else the env's evidence counters
     calls = trajectory.get(getattr(policy, "count_key", schema.TOOL_CALL_COUNT_KEY), None)
     tool_calls = nxt.get(schema.TOOL_CALLS_KEY, None)
     format_ok = nxt.get(schema.FORMAT_OK_KEY, None)
-    for j in range(n):
-        end = int(last[j]) + 1
-        group = first_group + j // group_size
-        traj = group * group_size + j % group_size
-        row = trajectory[j, :end].select(*selected)
-        total = reward[j, :end].sum()
-        row.set(schema.ACTION_IS_PAD_KEY, pad[j, :end])
-        row.set(schema.GROUP_ID_KEY, torch.full((end, 1), group, dtype=torch.int64))
-        row.set(schema.TRAJ_IDS_KEY, torch.full((end,), traj, dtype=torch.int64))
-        row.set(("next", schema.REWARD_KEY), reward[j, :end])
-        row.set(("next", schema.DONE_KEY), done[j, :end].unsqueeze(-1))
-        row.set((schema.GRPO_KEY, "episode_reward"), total.expand(end, 1).clone())
-        rows.append(row)
-        stats["group_id"].append(group)
-        stats["traj_id"].append(traj)
-        stats["seed"].append(wave_seeds[j // group_size])
-        stats["reward"].append(float(total))
-        stats["success"].append(bool(nxt.get(schema.SUCCESS_KEY)[j, end - 1].any()))
-        stats["format_ok"].append(True if format_ok is None else bool(format_ok[j, end - 1].all()))
-        stats["decisions"].append(end)
-        stats["steps"].append(int(nxt.get("step_count")[j, end - 1]))
-        if calls is not None:
-            stats["tool_calls"].append(int(calls[j, :end].sum()))
-        else:
-            stats["tool_calls"].append(0 if tool_calls is None else int(tool_calls[j, end - 1].sum()))
+    if calls is not None:
+        n_calls = int(calls.sum())
+    else:
+        n_calls = 0 if tool_calls is None else int(tool_calls[end - 1].sum())
+    stat = {
+        "group_id": group, "traj_id": traj, "seed": int(seed), "reward": float(total),
+        "success": bool(nxt.get(schema.SUCCESS_KEY)[end - 1].any()),
+        "format_ok": True if format_ok is None else bool(format_ok[end - 1].all()),
+        "decisions": end, "steps": int(nxt.get("step_count")[end - 1]), "tool_calls": n_calls,
+    }
+    return row, stat
+
+
+def _episode_table(stats: list[dict]) -> TensorDictBase:
+    """The per-episode TensorDict ``[N]`` (keys :data:`EPISODE_KEYS`) of a list of :func:`_episode` statistics."""
     dtypes = {"reward": torch.float32, "success": torch.bool, "format_ok": torch.bool}
-    episodes = TensorDict(
-        {k: torch.tensor(v, dtype=dtypes.get(k, torch.int64)) for k, v in stats.items()}, batch_size=[n]
+    return TensorDict(
+        {k: torch.tensor([stat[k] for stat in stats], dtype=dtypes.get(k, torch.int64)) for k in EPISODE_KEYS},
+        batch_size=[len(stats)],
     )
-    return rows, episodes

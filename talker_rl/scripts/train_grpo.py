@@ -9,7 +9,10 @@ the evidence transforms of the record, chunk execution, the sparse reward
 ``R = success_weight * 1[success] + format_weight * 1[every tool call
 parsed]``), resume from the latest checkpoint of ``--out`` when there is one,
 then per iteration: collect ``--groups-per-iteration`` groups of
-``--group-size`` sampled episodes (:func:`~talker_rl.rl.collect_groups`),
+``--group-size`` sampled episodes (:func:`~talker_rl.rl.collect_groups` on
+batched envs, or with ``--env-backend multi`` / ``ray``
+:func:`~talker_rl.rl.collect_groups_on_collector` on torchrl's
+``MultiSyncCollector`` / ``RayCollector`` workers),
 update (:func:`~talker_rl.rl.grpo_update`: group-relative advantages, then
 ``--epochs`` passes of ``--batch-size`` minibatches from a torchrl replay
 buffer, AdamW, gradient clipping), log, checkpoint. With ``--eval-episodes
@@ -57,11 +60,13 @@ Why not :class:`torchrl.trainers.algorithms.grpo.GRPOTrainer` (torchrl 0.14.1):
 it is the generic :class:`~torchrl.trainers.Trainer` loop (``for batch in
 collector``, frames counted against ``total_frames``, the replay buffer
 extended with each yielded batch in ``pre_epoch``), so it needs a collector
-that yields whole groups. The torchrl collectors cannot (see
-:mod:`talker_rl.rl._groups`: they auto-reset finished workers and cut
-batches by frames or first-completed trajectories), and the advantage must
+that yields whole groups. The torchrl collectors yield frames (they
+auto-reset finished workers and cut batches by frames or first-completed
+trajectories); ``--env-backend multi`` / ``ray`` runs them and assembles
+whole groups from their batches by episode tag
+(:func:`~talker_rl.rl.collect_groups_on_collector`), and the advantage must
 be computed on the complete groups before the buffer is filled, which the
-trainer's hooks do per collected batch only after a custom collector exists.
+trainer's hooks do per collected batch.
 Its remaining pieces are LLM-specific (weight-sync to vLLM/SGLang, LLM
 logging) or available directly: the loss is a torchrl ``LossModule``, the
 buffer a torchrl ``ReplayBuffer``, checkpoints torchrl ``Checkpoint`` /
@@ -118,7 +123,7 @@ _CONFIG = "train_config.json"
 # Arguments that may change between an interrupted run and its resumption.
 _RESUMABLE = {
     "iterations", "resume", "logger", "checkpoint_every", "keep_checkpoints", "threads", "eval_episodes",
-    "eval_seed", "env_backend", "num_envs", "device",
+    "eval_seed", "env_backend", "num_envs", "device", "ray_address",
 }
 _SEED_STRIDE = 1_000_000
 
@@ -151,9 +156,11 @@ class TrainGRPOConfig:
     group_size: int = 16
     """rollouts per group, M (paper: 16); >= 2"""
     num_envs: int = 0
-    """env workers, a multiple of --group-size (0: one group at a time, --group-size workers)"""
-    env_backend: Literal["serial", "parallel"] = "serial"
-    """serial: the workers in this process; parallel: one process per worker (the episodes do not change)"""
+    """env workers (0: --group-size); serial / parallel: a multiple of --group-size (a wave plays whole groups)"""
+    env_backend: Literal["serial", "parallel", "multi", "ray"] = "serial"
+    """where the group rollouts run: serial (batched envs in this process), parallel (ParallelEnv, one process per worker; the episodes do not change), multi (torchrl's MultiSyncCollector over --num-envs worker processes) or ray (torchrl's RayCollector, --num-envs Ray actors; pip install talker_rl[distributed]); multi / ray seed each decision's draws from the episode, so they sample other tokens than serial / parallel but the same for any --num-envs"""
+    ray_address: str = ""
+    """with --env-backend ray: an existing Ray cluster ("auto" or HOST:PORT; empty: start a local one)"""
     lr: float = 1e-5
     """AdamW learning rate"""
     weight_decay: float = 0.0
@@ -218,7 +225,18 @@ class TrainGRPOConfig:
                      "image_size", "seed", "eval_seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
-        if self.num_envs and self.num_envs % self.group_size:
+        if self.env_backend not in ("serial", "parallel", "multi", "ray"):
+            raise ValueError(
+                f"env_backend must be 'serial', 'parallel', 'multi' or 'ray', got {self.env_backend!r}."
+            )
+        if self.ray_address and self.env_backend != "ray":
+            raise ValueError(f"ray_address={self.ray_address!r} needs --env-backend ray, got {self.env_backend!r}.")
+        if self.tool_calls and self.env_backend in ("multi", "ray"):
+            raise ValueError(
+                f"--tool-calls runs the tools inside the policy, which --env-backend {self.env_backend} would send to "
+                "the collector workers with its tool backends; use --env-backend serial or parallel with --tool-calls."
+            )
+        if self.num_envs and self.num_envs % self.group_size and self.env_backend in ("serial", "parallel"):
             raise ValueError(
                 f"num_envs={self.num_envs} must be a multiple of group_size={self.group_size} (the workers of a "
                 f"wave play whole groups); use --num-envs {self.group_size * max(1, self.num_envs // self.group_size)}."
@@ -306,13 +324,18 @@ def _episode_metrics(episodes) -> dict[str, float]:
     }
 
 
+def _batched_backend(config: TrainGRPOConfig) -> str:
+    """The batched-env backend of the held-out evaluation (the collector backends evaluate on ParallelEnv)."""
+    return config.env_backend if config.env_backend in ("serial", "parallel") else "parallel"
+
+
 def _held_out(checkpoint, config: TrainGRPOConfig, env_name: str, execute: int, progress: bool) -> dict:
     from talker_rl.evaluation import evaluate
 
     results = evaluate(
         checkpoint, env=env_name, episodes=config.eval_episodes, seed=config.eval_seed, max_steps=config.max_steps,
         replan_every=execute, evidence=config.evidence, image_size=config.image_size,
-        num_envs=min(config.num_envs or config.group_size, config.eval_episodes), backend=config.env_backend,
+        num_envs=min(config.num_envs or config.group_size, config.eval_episodes), backend=_batched_backend(config),
         progress=progress,
     )
     rows = results["episodes"]
@@ -350,7 +373,7 @@ def _held_out_calls(checkpoint, config: TrainGRPOConfig, env_name: str, execute:
     workers = max(1, min(config.num_envs or config.group_size, config.eval_episodes))
     env = make_group_env(_BaseEnv(env_name, size, max_steps), num_envs=workers, max_steps=max_steps, execute=execute,
                          success_weight=config.success_weight, format_weight=config.format_weight,
-                         backend=config.env_backend, tool_calls=True)
+                         backend=_batched_backend(config), tool_calls=True)
     seeds = [config.eval_seed + k for k in range(config.eval_episodes)]
     successes, tool_calls = [], []
     try:
@@ -432,7 +455,7 @@ def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
     from talker_rl.evaluation._evaluate import _check_compatible, caption_mode
     from talker_rl.objectives import GRPOLoss
     from talker_rl.modules import ToolCallingPolicy
-    from talker_rl.rl import TemperatureSampling, collect_groups, grpo_update, make_group_env
+    from talker_rl.rl import TemperatureSampling, collect_groups, collect_groups_on_collector, grpo_update, make_group_env
 
     start_time = time.perf_counter()
     if config.threads:
@@ -503,7 +526,8 @@ def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
     sampler = torch.Generator().manual_seed(config.seed)
     saver = training_checkpoint(policy, optimizer, sampler, record)
     rotation = checkpoint_rotation(out, config.keep_checkpoints)
-    env = make_group_env(
+    on_collector = config.env_backend in ("multi", "ray")
+    env = None if on_collector else make_group_env(
         _BaseEnv(env_name, size, max_steps), num_envs=config.num_envs or config.group_size, max_steps=max_steps,
         evidence=evidence, execute=execute, success_weight=config.success_weight,
         format_weight=config.format_weight, backend=config.env_backend, tool_calls=config.tool_calls,
@@ -512,7 +536,8 @@ def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
     rollout_policy = actor if calls is None else ToolCallingPolicy(actor, calls)
     logger = _make_logger(config.logger, out) if ctx.is_main else None
     policy.eval()  # no dropout: the sampled episodes and the loss's ratio see the same network
-    env.start()  # before the RNG states are restored, as in an uninterrupted run
+    if env is not None:
+        env.start()  # before the RNG states are restored, as in an uninterrupted run
     start = 0
     checkpoint = latest_checkpoint(out) if config.resume else None
     if checkpoint is not None:
@@ -538,12 +563,20 @@ def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
             if ctx.enabled:  # this rank's groups: disjoint seeds, its own token-sampling stream
                 torch.manual_seed(_rank_seed(config.seed, iteration, ctx.rank))
                 seeds = seeds[ctx.rank * share:(ctx.rank + 1) * share]
-            # sampled under InteractionType.RANDOM inside collect_groups
-            decisions, episodes = collect_groups(
-                rollout_policy, env, seeds=seeds,
-                group_size=config.group_size, max_steps=max_steps,
-                group_offset=iteration * config.groups_per_iteration + ctx.rank * share,
-            )
+            offset = iteration * config.groups_per_iteration + ctx.rank * share
+            if on_collector:  # the workers sample, each decision seeded from the iteration, rank and episode
+                decisions, episodes = collect_groups_on_collector(
+                    rollout_policy, _BaseEnv(env_name, size, max_steps), seeds=seeds, group_size=config.group_size,
+                    max_steps=max_steps, evidence=evidence, execute=execute, success_weight=config.success_weight,
+                    format_weight=config.format_weight, group_offset=offset, backend=config.env_backend,
+                    workers=config.num_envs or config.group_size, sample_seed=_rank_seed(config.seed, iteration, ctx.rank),
+                    torch_threads=1, ray_address=config.ray_address or None, device=device,
+                )
+            else:  # sampled under InteractionType.RANDOM inside collect_groups
+                decisions, episodes = collect_groups(
+                    rollout_policy, env, seeds=seeds, group_size=config.group_size, max_steps=max_steps,
+                    group_offset=offset,
+                )
             if ctx.enabled:  # every rank updates on the whole iteration (its shard of each minibatch)
                 decisions, episodes = _gather(decisions, ctx), _gather(episodes, ctx)
             update = grpo_update(
@@ -564,7 +597,7 @@ def _run(config: TrainGRPOConfig, ctx, *, progress: bool) -> dict:
                 ctx.barrier()  # no rank runs ahead of a checkpoint being written
     finally:
         bar.close()
-        if not env.is_closed:
+        if env is not None and not env.is_closed:
             env.close()
     final = out / "policy"
     if ctx.is_main:

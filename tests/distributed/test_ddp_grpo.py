@@ -73,6 +73,9 @@ def _update(ctx, ddp=None, actor=None):
 
 
 def _update_worker(rank, world, port, results):
+    # a forked child must not enter the OpenMP pool its parent started (GOMP hangs after a fork: seen under
+    # pytest-xdist, whose worker had run multi-threaded tests before)
+    torch.set_num_threads(1)
     _environ(rank, world, port)
     ctx = init_distributed("cpu")
     try:
@@ -105,6 +108,7 @@ FAST = {"env": "testing:point", "group_size": 2, "max_steps": 4, "batch_size": 4
 def _grpo_worker(rank, world, port, config, results):
     from talker_rl.scripts.train_grpo import TrainGRPOConfig, run
 
+    torch.set_num_threads(1)  # forked: see _update_worker
     _environ(rank, world, port)
     summary = run(TrainGRPOConfig(**config), progress=False)
     Path(results, f"rank{rank}.json").write_text(json.dumps({k: summary[k] for k in (

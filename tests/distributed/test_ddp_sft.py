@@ -50,6 +50,9 @@ def _free_port() -> int:
 
 
 def _worker(rank: int, world: int, port: int, config: dict, results: str) -> None:
+    # a forked child must not enter the OpenMP pool its parent started (GOMP hangs after a fork: seen under
+    # pytest-xdist, whose worker had run multi-threaded tests before)
+    torch.set_num_threads(1)
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     summary = run(TrainSFTConfig(**config), progress=False)

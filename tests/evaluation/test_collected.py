@@ -139,6 +139,25 @@ def test_episode_end_inside_a_chunk_moves_the_schedule_on():
     assert tags == [(7, 2, False, 7), (7, 3, True, 8), (8, 2, False, 8)]
 
 
+def test_a_reset_after_only_the_wait_re_uses_the_seed():
+    from torchrl.envs import Compose, StepCounter, TransformedEnv
+
+    from talker_rl.evaluation._collected import WaitSteps
+    from talker_rl.testing import PointTabletopEnv
+
+    env = TransformedEnv(PointTabletopEnv(image_size=16, max_episode_steps=4),
+                         Compose(ScheduledSeeds([7, 8]), StepCounter(), WaitSteps(2)))
+    first = env.reset()
+    # a second reset with no step of the episode (a collector's start-up reset): the same seed and the same state
+    again = env.reset()
+    assert int(first["scheduled_seed"]) == int(again["scheduled_seed"]) == 7
+    assert int(again["scheduled_step"]) == 0 and int(again["step_count"]) == 2
+    torch.testing.assert_close(first["observation", "state"], again["observation", "state"], rtol=0, atol=0)
+    # a step of the episode, then a reset: the next seed
+    env.rand_step(again)
+    assert int(env.reset()["scheduled_seed"]) == 8
+
+
 @pytest.mark.parametrize("kwargs, error, match", [
     ({"workers": 0}, ValueError, r"workers must be >= 1, got 0"),
     ({"workers": 2.0}, TypeError, r"workers must be an int, got float"),

@@ -121,15 +121,23 @@ if __name__ == "__main__":
 def test_isolated_workers_exit_when_the_runner_is_killed(tmp_path):
     (tmp_path / "orphan.py").write_text(_ORPHAN)
     marker = tmp_path / "worker.pid"
-    process = subprocess.Popen([sys.executable, str(tmp_path / "orphan.py"), str(marker)])
-    deadline = time.monotonic() + 60
+    log = tmp_path / "orphan.log"
+    with log.open("w") as stderr:
+        process = subprocess.Popen([sys.executable, str(tmp_path / "orphan.py"), str(marker)], stderr=stderr)
+    # the forkserver imports torch twice before the worker starts: minutes on a loaded 2-core CI machine
+    deadline = time.monotonic() + 300
     while not (marker.is_file() and marker.read_text()) and time.monotonic() < deadline:
+        if process.poll() is not None:
+            pytest.fail(f"the runner exited with {process.returncode} before its worker started: {log.read_text()}")
         time.sleep(0.05)
+    if not (marker.is_file() and marker.read_text()):
+        process.kill()
+        pytest.fail(f"the worker did not start within 300 s: {log.read_text()}")
     worker = int(marker.read_text())
     assert _alive(worker)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
-    deadline = time.monotonic() + 15
+    deadline = time.monotonic() + 60
     while _alive(worker) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not _alive(worker)  # it would otherwise sleep on for two minutes, as a cell would run on

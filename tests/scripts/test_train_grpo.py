@@ -119,7 +119,9 @@ def test_cli_runs_train_grpo(init, tmp_path, capsys):
     assert "no such folder" in capsys.readouterr().err
 
 
-def test_an_in_context_policy_runs_the_evidence_tools_and_the_ratio_starts_at_one(init, tmp_path):
+# multi: the evidence runs in the collector workers and the stored log-probs come from the workers' policy copy
+@pytest.mark.parametrize("env_backend", ["serial", "multi"])
+def test_an_in_context_policy_runs_the_evidence_tools_and_the_ratio_starts_at_one(init, tmp_path, env_backend):
     import shutil
 
     from talker_rl.data import EvidenceConfig
@@ -129,10 +131,29 @@ def test_an_in_context_policy_runs_the_evidence_tools_and_the_ratio_starts_at_on
     write_evidence_record(path, kind="in-context", evidence=EvidenceConfig(period=1).to_dict(), env="testing:point",
                           image_size=[16, 16])
     summary = run(TrainGRPOConfig(init=str(path), out=str(tmp_path / "run"), iterations=1,
-                                  **{**FAST, "batch_size": 64}), progress=False)
+                                  env_backend=env_backend, **{**FAST, "batch_size": 64}), progress=False)
     metrics = summary["metrics"]
     assert metrics["tool_calls_per_episode"] > 0  # the oracle tools ran on the keyframes
     # one minibatch, before any step: the loss's recomputed log-probs (captions read back from the replay buffer)
     # equal the behaviour log-probs stored at sampling time
     assert metrics["optim_steps"] == 1
     assert metrics["clip_fraction"] == 0.0 and abs(metrics["ess"] - 1.0) < 1e-4 and metrics["kl_to_ref"] < 1e-6
+
+
+def test_collector_rollouts_train_the_same_weights_for_any_worker_count(init, tmp_path, reach_right):
+    # --env-backend multi: the groups on torchrl's MultiSyncCollector, each decision's draws seeded by its episode
+    config = {**FAST, "init": str(init), "iterations": 2, "env_backend": "multi", "logger": "csv"}
+    one = run(TrainGRPOConfig(out=str(tmp_path / "one"), num_envs=1, **config), progress=False)
+    two = run(TrainGRPOConfig(out=str(tmp_path / "two"), num_envs=2, **config), progress=False)
+    assert [h["mean_reward"] for h in one["history"]] == [h["mean_reward"] for h in two["history"]]
+    assert all(abs(h["mean_reward"] - (h["success_rate"] + 0.1)) < 1e-6 for h in one["history"])
+    first, second = _weights(tmp_path / "one"), _weights(tmp_path / "two")
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    before = load_policy(init)["policy"].state_dict()
+    assert any(not torch.equal(before[k], first[k]) for k in first)
+    with pytest.raises(ValueError, match="env_backend must be 'serial', 'parallel', 'multi' or 'ray'"):
+        TrainGRPOConfig(init=str(init), env_backend="threads")
+    with pytest.raises(ValueError, match="needs --env-backend ray"):
+        TrainGRPOConfig(init=str(init), ray_address="auto")
+    with pytest.raises(ValueError, match="--tool-calls runs the tools inside the policy"):
+        TrainGRPOConfig(init=str(init), tool_calls=True, env_backend="multi")
