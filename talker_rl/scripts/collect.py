@@ -92,6 +92,10 @@ class CollectConfig:
     """robosuite expert: steps the gripper closes before lifting (5 keeps every grasp step visible in the finger state)"""
     expert_descend_tol: float = 0.006
     """robosuite expert: the grasp starts within this distance (m) of the grasp point"""
+    expert_noise: float = 0.0
+    """DART noise injection: the env executes the expert's action plus Gaussian noise of this standard deviation (action units, every dimension but the gripper); the stored action is the expert's own (0: no noise)"""
+    expert_noise_correlation: float = 0.0
+    """AR(1) correlation of --expert-noise from one step to the next, in [0, 1) (0.9: a drift over about 10 steps)"""
     overwrite: bool = False
     """start over: move an existing --out aside to <out>.old-<timestamp> (default: resume it)"""
     workers: int = 1
@@ -129,6 +133,15 @@ class CollectConfig:
             raise ValueError(
                 f"--expert-yaw/--expert-grasp-steps/--expert-descend-tol drive the robosuite expert only, "
                 f"got env={self.env!r}; drop them for this env."
+            )
+        if not self.expert_noise >= 0:
+            raise ValueError(f"expert_noise must be >= 0 (action units), got {self.expert_noise}.")
+        if not 0 <= self.expert_noise_correlation < 1:
+            raise ValueError(f"expert_noise_correlation must be in [0, 1), got {self.expert_noise_correlation}.")
+        if self.expert_noise and self.collector != "local":
+            raise ValueError(
+                f"--expert-noise perturbs the expert of the local path only, got --collector {self.collector}; "
+                "pass --collector local."
             )
         if self.frames_per_worker < 1:
             raise ValueError(f"frames_per_worker must be >= 1, got {self.frames_per_worker}.")
@@ -260,6 +273,10 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
     env = make_env(config.env, **env_kwargs)
     try:
         expert = make_expert(env, **config.expert_options())
+        if config.expert_noise:
+            from talker_rl.envs.experts import PerturbedExpert
+
+            expert = PerturbedExpert(expert, sigma=config.expert_noise, correlation=config.expert_noise_correlation)
         moved = check_output(config)
         writer = DemoWriter(out, env_name=config.env, seed=config.seed)
     except BaseException:
@@ -292,10 +309,16 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
         if config.collector == "local":
             for index in todo:
                 env.set_seed(writer.episode_seed(index))
+                if config.expert_noise:
+                    expert.start_episode(writer.episode_seed(index))
                 with torch.no_grad():
                     trajectory = env.rollout(
                         env.max_episode_steps, policy=expert, break_when_any_done=True
                     )
+                if config.expert_noise:
+                    from talker_rl.envs.experts import relabel
+
+                    trajectory = relabel(trajectory)  # imitate the expert, not the noise
                 store(index, trajectory)
                 successes = [r.success for r in writer.records()]
                 bar.set_postfix(success=f"{sum(successes)}/{len(successes)}")

@@ -10,6 +10,8 @@ __all__ = [
     "RobosuiteExpert",
     "G1TabletopExpert",
     "MetaWorldExpert",
+    "PerturbedExpert",
+    "relabel",
     "make_expert",
 ]
 
@@ -17,6 +19,8 @@ _LAZY = {
     "RobosuiteExpert": "talker_rl.envs.experts._robosuite",
     "G1TabletopExpert": "talker_rl.envs.experts._tabletop",
     "MetaWorldExpert": "talker_rl.envs.experts._metaworld",
+    "PerturbedExpert": "talker_rl.envs.experts._perturbed",
+    "relabel": "talker_rl.envs.experts._perturbed",
 }
 
 
