@@ -22,7 +22,7 @@ from talker_rl.evaluation._evaluate import EVIDENCE_OVERRIDABLE, caption_mode, e
 from talker_rl.evaluation._probe import counterfactual_pairs, counterfactual_probe, episode_steps
 from talker_rl.evaluation._rollout import EVIDENCE_READ_KEY, EvalPolicy, StepRecorder, make_eval_env, run_episodes
 from talker_rl.evaluation._training import SeedSchedule, TrainingEvaluator, episode_metrics
-from talker_rl.evaluation._stats import format_summary_table, summarize_task, wilson_interval
+from talker_rl.evaluation._stats import format_summary_table, mcnemar_exact, summarize_task, wilson_interval
 
 __all__ = [
     "evaluate",
@@ -57,4 +57,5 @@ __all__ = [
     "format_summary_table",
     "summarize_task",
     "wilson_interval",
+    "mcnemar_exact",
 ]

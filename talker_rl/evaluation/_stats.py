@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["wilson_interval", "summarize_task", "format_summary_table"]
+__all__ = ["wilson_interval", "mcnemar_exact", "summarize_task", "format_summary_table"]
 
 _Z95 = 1.959963984540054
 
@@ -37,6 +37,36 @@ def wilson_interval(successes: int, trials: int, *, z: float = _Z95) -> tuple[fl
     low = 0.0 if successes == 0 else max(0.0, centre - half)
     high = 1.0 if successes == trials else min(1.0, centre + half)
     return low, high
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of paired outcomes (a binomial test on the discordant pairs).
+
+    Under the null hypothesis that two policies succeed equally often on the
+    same episodes, each of the ``only_a + only_b`` discordant episodes (one
+    policy succeeds, the other fails) goes either way with probability 1/2:
+    ``p = min(1, 2 * P[Binomial(only_a + only_b, 1/2) <= min(only_a, only_b)])``.
+
+    Args:
+        only_a (int): episodes where only the first policy succeeded.
+        only_b (int): episodes where only the second one did.
+
+    Raises:
+        ValueError: for a negative count.
+
+    Examples:
+        >>> round(mcnemar_exact(15, 5), 4)
+        0.0414
+        >>> mcnemar_exact(0, 0), mcnemar_exact(3, 3)
+        (1.0, 1.0)
+    """
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"need discordant counts >= 0, got only_a={only_a}, only_b={only_b}.")
+    n, k = only_a + only_b, min(only_a, only_b)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
 
 
 def summarize_task(rows: list[dict]) -> dict:

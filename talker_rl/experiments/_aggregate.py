@@ -7,6 +7,12 @@ seed-to-seed spread, which the per-seed table and the ``seed_mean`` / ``seed_std
 entries show). In the ``main_table`` and ``data_efficiency`` layouts the methods of a
 task (and demo count) are compared on the seeds that every one of them finished, so
 each rate there pools the same seeds. Only cells with ``done.json`` count.
+
+Paired comparison: every two methods of a row are also compared episode by episode
+(the same training seed and the same evaluation episode seed): how many episodes both
+solve, only one of them, or neither, per training seed and pooled, with the exact
+McNemar p-value of the pooled discordant counts. The episode outcomes are read from
+each eval cell's ``out/results.json``.
 """
 from __future__ import annotations
 
@@ -19,7 +25,7 @@ from pathlib import Path
 from talker_rl.experiments._plan import _product, plan_grid, variant_label
 from talker_rl.experiments._runner import read_done
 
-__all__ = ["aggregate", "collect_groups", "format_rate", "POOLING"]
+__all__ = ["aggregate", "collect_groups", "paired_comparisons", "format_rate", "POOLING"]
 
 #: How rates over seeds are pooled (copied into every output file).
 POOLING = ("pooled rate = total successes / total episodes over the finished seeds; 95 % Wilson score interval "
@@ -106,6 +112,68 @@ def collect_groups(config, *, root: str | Path | None = None) -> list[dict]:
     return groups
 
 
+def _episode_outcomes(root: Path, cell_id: str) -> dict[int, bool] | None:
+    """``{episode seed: success}`` of a finished eval cell (``None`` when its results are gone)."""
+    try:
+        rows = json.loads((root / cell_id / "out" / "results.json").read_text())["episodes"]
+        return {int(row["seed"]): bool(row["success"]) for row in rows}
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+        return None
+
+
+def paired_comparisons(config, groups: list[dict], *, root: str | Path | None = None) -> list[dict]:
+    """Every two methods of each row (task, demos, variants), compared on the same episodes.
+
+    Args:
+        config (ExperimentConfig): the grid.
+        groups (list of dict): :func:`collect_groups`'s groups.
+
+    Keyword Args:
+        root (str | Path, optional): the cells' folder (default: ``config.root``).
+
+    Returns:
+        One dict per row and method pair (``a`` before ``b`` in the config's order):
+        ``task``, ``demos``, ``train_variant``, ``eval_variant``, ``a``, ``b``, ``seeds``
+        (``{training seed: {"both", "only_a", "only_b", "neither"}}``, on the episode
+        seeds both cells played), ``pooled`` (the sums) and ``mcnemar_p`` (exact,
+        two-sided, on the pooled ``only_a`` / ``only_b``); ``seeds_without_results``
+        lists training seeds whose ``results.json`` is missing (left out).
+    """
+    from talker_rl.evaluation._stats import mcnemar_exact
+
+    root = Path(config.root if root is None else root)
+    methods = [s.name for s in config.method_specs()]
+    rows: dict[tuple, dict[str, dict]] = {}
+    for group in groups:
+        rows.setdefault(_row_key(group), {})[group["method"]] = group
+    out = []
+    for key, by_method in rows.items():
+        for i, a in enumerate(methods):
+            for b in methods[i + 1 :]:
+                seeds, without = {}, []
+                for seed in sorted(set(by_method[a]["seeds"]) & set(by_method[b]["seeds"])):
+                    first = _episode_outcomes(root, by_method[a]["seeds"][seed]["cell"])
+                    second = _episode_outcomes(root, by_method[b]["seeds"][seed]["cell"])
+                    if first is None or second is None:
+                        without.append(seed)
+                        continue
+                    common = sorted(set(first) & set(second))
+                    seeds[seed] = {
+                        "both": sum(first[e] and second[e] for e in common),
+                        "only_a": sum(first[e] and not second[e] for e in common),
+                        "only_b": sum(second[e] and not first[e] for e in common),
+                        "neither": sum(not first[e] and not second[e] for e in common),
+                    }
+                if not seeds:
+                    continue
+                pooled = {k: sum(s[k] for s in seeds.values()) for k in ("both", "only_a", "only_b", "neither")}
+                out.append({"task": key[0], "demos": key[1], "train_variant": key[2], "eval_variant": key[3],
+                            "a": a, "b": b, "seeds": seeds, "pooled": pooled,
+                            "mcnemar_p": mcnemar_exact(pooled["only_a"], pooled["only_b"]),
+                            "seeds_without_results": without})
+    return out
+
+
 def _matched(groups: list[dict], methods: list[str]) -> tuple[dict[str, float], list[int], int | None]:
     """Rates of ``methods`` pooled over the seeds all of them finished; those seeds; episodes per seed."""
     by_method = {g["method"]: g for g in groups}
@@ -124,7 +192,7 @@ def _row_key(group: dict) -> tuple:
     return group["task"], group["demos"], group["train_variant"], group["eval_variant"]
 
 
-def _markdown(config, groups: list[dict], command: str, sweeps: bool) -> str:
+def _markdown(config, groups: list[dict], command: str, sweeps: bool, paired: list[dict] | None = None) -> str:
     methods = [s.name for s in config.method_specs()]
     head = ["task", "demos"] + (["train variant", "eval variant"] if sweeps else [])
     rows: dict[tuple, dict[str, dict]] = {}
@@ -171,6 +239,19 @@ def _markdown(config, groups: list[dict], command: str, sweeps: bool) -> str:
             values = [pooled["decision_ms"], pooled["decisions_with_evidence"], pooled["tool_calls"]]
             lines.append("| " + " | ".join(lead(key) + [method] + ["-" if v is None else f"{v:.1f}" for v in values])
                          + " |")
+    if paired:
+        lines += ["", "## Paired by episode (same training seed, same evaluation episode)", "",
+                  "Counts pooled over the training seeds (per seed in brackets: both / only A / only B / neither); "
+                  "p: exact two-sided McNemar test on the pooled discordant episodes.", "",
+                  "| " + " | ".join(head + ["A", "B", "both", "only A", "only B", "neither", "McNemar p", "per seed"])
+                  + " |", "|" + "---|" * (len(head) + 8)]
+        for pair in paired:
+            key = (pair["task"], pair["demos"], pair["train_variant"], pair["eval_variant"])
+            pooled = pair["pooled"]
+            per_seed = "; ".join(f"seed {seed}: {c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}"
+                                 for seed, c in pair["seeds"].items())
+            lines.append("| " + " | ".join(lead(key) + [pair["a"], pair["b"]] + [str(pooled[k]) for k in (
+                "both", "only_a", "only_b", "neither")] + [f"{pair['mcnemar_p']:.3f}", per_seed]) + " |")
     missing = [(g, s) for g in groups for s in g["missing_seeds"]]
     if missing:
         lines += ["", f"## Not finished ({len(missing)} eval cells)", ""]
@@ -246,7 +327,8 @@ def aggregate(config, *, root: str | Path | None = None, out: str | Path | None 
             ``talker-rl experiment aggregate --config <config.source>``).
 
     Returns:
-        ``{"files": [paths], "layout": the <name>.json content, "groups", "table" (markdown)}``.
+        ``{"files": [paths], "layout": the <name>.json content, "groups", "paired"
+        (:func:`paired_comparisons`, also in ``<name>_per_seed.json``), "table" (markdown)}``.
 
     Examples:
         >>> import tempfile
@@ -285,11 +367,12 @@ def aggregate(config, *, root: str | Path | None = None, out: str | Path | None 
     else:
         layout = {"_meta": meta, "groups": groups}
     out.mkdir(parents=True, exist_ok=True)
-    table = _markdown(config, groups, command, sweeps)
+    paired = paired_comparisons(config, groups, root=root)
+    table = _markdown(config, groups, command, sweeps, paired)
     paths = [out / f"{config.name}.json", out / f"{config.name}_per_seed.json", out / f"{config.name}.md"]
     paths[0].write_text(json.dumps(layout, indent=1) + "\n")
-    paths[1].write_text(json.dumps({"_meta": meta, "groups": groups}, indent=1) + "\n")
+    paths[1].write_text(json.dumps({"_meta": meta, "groups": groups, "paired": paired}, indent=1) + "\n")
     paths[2].write_text(table)
     if _plot(config, groups, out / f"{config.name}.png", command, sweeps):
         paths.append(out / f"{config.name}.png")
-    return {"files": [str(p) for p in paths], "layout": layout, "groups": groups, "table": table}
+    return {"files": [str(p) for p in paths], "layout": layout, "groups": groups, "paired": paired, "table": table}

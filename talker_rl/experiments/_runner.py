@@ -6,7 +6,8 @@ Layout of ``<root>/<cell-id>/``:
     ``out/``        what the command writes (demos, annotated demos, the train-sft run,
                     the evaluation's ``results.json``).
     ``done.json``   written last, atomically (temporary file, fsync, rename): the result.
-                    Only cells with it count; aggregation reads nothing else.
+                    Only cells with it count; aggregation reads it (and, for the
+                    paired comparison, a finished eval cell's ``out/results.json``).
 
 A cell folder without ``done.json`` is the leftover of a killed or failed run: it is
 removed and the cell redone, except a train cell whose ``cell.json`` is unchanged,

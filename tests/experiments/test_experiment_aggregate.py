@@ -105,3 +105,51 @@ def test_sweeps_reuse_tool_free_evaluations_in_every_variant(tmp_path):
     table = (tmp_path / "results" / "robust.md").read_text()
     assert "| testing:point | 3 | base | detector_dropout=0.6 | 4/10 = 40 % [17, 69] (1 seeds) | " \
            "2/10 = 20 % [6, 51] (1 seeds) |" in table
+
+
+def _finish_with_episodes(cell, root, outcomes: dict[int, bool]):
+    _finish(cell, root, sum(outcomes.values()), len(outcomes))
+    out = cell.directory(root) / "out"
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [{"seed": seed, "success": success, "steps": 5} for seed, success in outcomes.items()]
+    (out / "results.json").write_text(json.dumps({"episodes": rows}))
+
+
+def test_paired_counts_match_episodes_by_training_seed_and_episode_seed(tmp_path):
+    from talker_rl.evaluation import mcnemar_exact
+
+    root = tmp_path / "cells"
+    config = ExperimentConfig(name="paired", layout="main_table", tasks=["testing:point"],
+                              methods=["bc", "in_context"], demos=[3], seeds=[0, 1, 2], root=str(root))
+    cells = _evals(config, root)
+    # seed 0: episodes 100-105; in_context listed in another order (matching is by episode seed, not position)
+    bc0 = {100: True, 101: True, 102: False, 103: False, 104: True, 105: False}
+    ic0 = {105: True, 104: True, 103: False, 102: True, 101: False, 100: True}
+    # seed 1: in_context played one episode fewer (only the shared episode seeds count)
+    bc1 = {100: True, 101: True, 102: True}
+    ic1 = {100: False, 101: True}
+    for (method, seed), outcomes in {("bc", 0): bc0, ("in_context", 0): ic0, ("bc", 1): bc1,
+                                     ("in_context", 1): ic1}.items():
+        _finish_with_episodes(cells[("testing:point", method, seed, 3)], root, outcomes)
+    # seed 2: finished, but the results file is gone: left out, and said so
+    _finish(cells[("testing:point", "bc", 2, 3)], root, 1, 2)
+    _finish(cells[("testing:point", "in_context", 2, 3)], root, 1, 2)
+
+    written = aggregate(config, root=root, out=tmp_path / "results")
+    [pair] = written["paired"]
+    # by hand: seed 0 both {100, 104}, bc only {101}, ic only {102, 105}, neither {103};
+    # seed 1 both {101}, bc only {100}
+    assert (pair["a"], pair["b"]) == ("bc", "in_context")
+    assert pair["seeds"] == {0: {"both": 2, "only_a": 1, "only_b": 2, "neither": 1},
+                             1: {"both": 1, "only_a": 1, "only_b": 0, "neither": 0}}
+    assert pair["pooled"] == {"both": 3, "only_a": 2, "only_b": 2, "neither": 1}
+    assert pair["mcnemar_p"] == 1.0 and pair["seeds_without_results"] == [2]
+    per_seed = json.loads((tmp_path / "results" / "paired_per_seed.json").read_text())
+    assert per_seed["paired"][0]["pooled"] == pair["pooled"]
+    markdown = (tmp_path / "results" / "paired.md").read_text()
+    assert "| testing:point | 3 | bc | in_context | 3 | 2 | 2 | 1 | 1.000 | seed 0: 2/1/2/1; seed 1: 1/1/0/0 |" in markdown
+    # the exact test, by hand: 15 vs 5 discordant gives 2 * sum_{i<=5} C(20, i) / 2^20
+    assert mcnemar_exact(15, 5) == pytest.approx(2 * 21700 / 2**20)
+    assert mcnemar_exact(5, 15) == mcnemar_exact(15, 5)
+    with pytest.raises(ValueError, match="need discordant counts >= 0, got only_a=-1, only_b=2"):
+        mcnemar_exact(-1, 2)
