@@ -10,7 +10,14 @@
 * :func:`aggregate`: JSON, markdown tables and PNG plots of the finished eval cells.
 * :func:`estimate_cost`: the plan's wall time from measured unit costs.
 """
-from talker_rl.experiments._aggregate import POOLING, aggregate, collect_groups, format_rate, paired_comparisons
+from talker_rl.experiments._aggregate import (
+    POOLING,
+    aggregate,
+    collect_groups,
+    compare_experiments,
+    format_rate,
+    paired_comparisons,
+)
 from talker_rl.experiments._config import (
     EVAL_OVERRIDABLE,
     LAYOUTS,
@@ -35,5 +42,5 @@ __all__ = [
     "ExperimentConfig", "MethodSpec", "METHODS", "LAYOUTS", "EVAL_OVERRIDABLE", "MISSING_EVAL_OPTIONS",
     "load_experiment", "Cell", "plan_cells", "cell_command", "estimate_cost", "DEFAULT_COSTS", "STAGES",
     "run_experiment", "run_cell", "read_done", "cell_state", "experiment_status", "DONE_FILE", "CELL_FILE",
-    "aggregate", "collect_groups", "format_rate", "paired_comparisons", "POOLING",
+    "aggregate", "collect_groups", "compare_experiments", "format_rate", "paired_comparisons", "POOLING",
 ]

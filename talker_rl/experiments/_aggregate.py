@@ -25,7 +25,7 @@ from pathlib import Path
 from talker_rl.experiments._plan import _product, plan_grid, variant_label
 from talker_rl.experiments._runner import read_done
 
-__all__ = ["aggregate", "collect_groups", "paired_comparisons", "format_rate", "POOLING"]
+__all__ = ["aggregate", "collect_groups", "compare_experiments", "paired_comparisons", "format_rate", "POOLING"]
 
 #: How rates over seeds are pooled (copied into every output file).
 POOLING = ("pooled rate = total successes / total episodes over the finished seeds; 95 % Wilson score interval "
@@ -121,6 +121,38 @@ def _episode_outcomes(root: Path, cell_id: str) -> dict[int, bool] | None:
         return None
 
 
+def _paired_counts(root: Path, cells_a: dict[int, str], cells_b: dict[int, str]) -> dict | None:
+    """Episode-by-episode counts of two groups' eval cells (``{training seed: cell id}`` each), or ``None``.
+
+    Returns ``{"seeds": {seed: {"both", "only_a", "only_b", "neither"}}, "pooled", "mcnemar_p",
+    "seeds_without_results"}`` on the training seeds both finished, the episodes matched by seed.
+    """
+    from talker_rl.evaluation._stats import mcnemar_exact
+
+    seeds, without = {}, []
+    for seed in sorted(set(cells_a) & set(cells_b)):
+        first, second = _episode_outcomes(root, cells_a[seed]), _episode_outcomes(root, cells_b[seed])
+        if first is None or second is None:
+            without.append(seed)
+            continue
+        common = sorted(set(first) & set(second))
+        seeds[seed] = {
+            "both": sum(first[e] and second[e] for e in common),
+            "only_a": sum(first[e] and not second[e] for e in common),
+            "only_b": sum(second[e] and not first[e] for e in common),
+            "neither": sum(not first[e] and not second[e] for e in common),
+        }
+    if not seeds:
+        return None
+    pooled = {k: sum(s[k] for s in seeds.values()) for k in ("both", "only_a", "only_b", "neither")}
+    return {"seeds": seeds, "pooled": pooled, "mcnemar_p": mcnemar_exact(pooled["only_a"], pooled["only_b"]),
+            "seeds_without_results": without}
+
+
+def _cells(group: dict) -> dict[int, str]:
+    return {seed: row["cell"] for seed, row in group["seeds"].items()}
+
+
 def paired_comparisons(config, groups: list[dict], *, root: str | Path | None = None) -> list[dict]:
     """Every two methods of each row (task, demos, variants), compared on the same episodes.
 
@@ -139,8 +171,6 @@ def paired_comparisons(config, groups: list[dict], *, root: str | Path | None = 
         two-sided, on the pooled ``only_a`` / ``only_b``); ``seeds_without_results``
         lists training seeds whose ``results.json`` is missing (left out).
     """
-    from talker_rl.evaluation._stats import mcnemar_exact
-
     root = Path(config.root if root is None else root)
     methods = [s.name for s in config.method_specs()]
     rows: dict[tuple, dict[str, dict]] = {}
@@ -150,28 +180,82 @@ def paired_comparisons(config, groups: list[dict], *, root: str | Path | None = 
     for key, by_method in rows.items():
         for i, a in enumerate(methods):
             for b in methods[i + 1 :]:
-                seeds, without = {}, []
-                for seed in sorted(set(by_method[a]["seeds"]) & set(by_method[b]["seeds"])):
-                    first = _episode_outcomes(root, by_method[a]["seeds"][seed]["cell"])
-                    second = _episode_outcomes(root, by_method[b]["seeds"][seed]["cell"])
-                    if first is None or second is None:
-                        without.append(seed)
-                        continue
-                    common = sorted(set(first) & set(second))
-                    seeds[seed] = {
-                        "both": sum(first[e] and second[e] for e in common),
-                        "only_a": sum(first[e] and not second[e] for e in common),
-                        "only_b": sum(second[e] and not first[e] for e in common),
-                        "neither": sum(not first[e] and not second[e] for e in common),
-                    }
-                if not seeds:
-                    continue
-                pooled = {k: sum(s[k] for s in seeds.values()) for k in ("both", "only_a", "only_b", "neither")}
-                out.append({"task": key[0], "demos": key[1], "train_variant": key[2], "eval_variant": key[3],
-                            "a": a, "b": b, "seeds": seeds, "pooled": pooled,
-                            "mcnemar_p": mcnemar_exact(pooled["only_a"], pooled["only_b"]),
-                            "seeds_without_results": without})
+                counts = _paired_counts(root, _cells(by_method[a]), _cells(by_method[b]))
+                if counts is not None:
+                    out.append({"task": key[0], "demos": key[1], "train_variant": key[2], "eval_variant": key[3],
+                                "a": a, "b": b, **counts})
     return out
+
+
+def compare_experiments(config, against, *, root: str | Path | None = None, out: str | Path | None = None,
+                        command: str | None = None) -> dict:
+    """Pair two experiments' groups of the same task, demos, variants and method, episode by episode.
+
+    For ablations that change a setting no sweep covers (the demos' expert, a train-sft
+    flag): ``config`` is the changed grid (A), ``against`` the reference (B), both with
+    cells in ``root``. Writes ``<out>/<A>_vs_<B>.json`` and ``.md``.
+
+    Args:
+        config (ExperimentConfig): grid A.
+        against (ExperimentConfig): grid B.
+
+    Keyword Args:
+        root (str | Path, optional): the cells' folder of both (default: ``config.root``).
+        out (str | Path, optional): the output folder (default: ``config.results``).
+        command (str, optional): the command recorded in the files.
+
+    Returns:
+        ``{"files", "pairs", "table"}``; each pair: ``task``, ``demos``, ``train_variant``,
+        ``eval_variant``, ``method``, ``a`` / ``b`` (``{"successes", "episodes"}`` on the
+        paired seeds), the counts of :func:`paired_comparisons` (``only_a``: A's wins).
+    """
+    root = Path(config.root if root is None else root)
+    out = Path(config.results if out is None else out)
+    if command is None:
+        command = shlex.join(["talker-rl", "experiment", "compare", "--config", config.source or "A",
+                              "--against", against.source or "B"])
+    reference = {(*_row_key(g), g["method"]): g for g in collect_groups(against, root=root)}
+    pairs = []
+    for group in collect_groups(config, root=root):
+        other = reference.get((*_row_key(group), group["method"]))
+        if other is None:
+            continue
+        counts = _paired_counts(root, _cells(group), _cells(other))
+        if counts is None:
+            continue
+        rates = {}
+        for name, g in (("a", group), ("b", other)):
+            rows = [g["seeds"][s] for s in counts["seeds"]]
+            rates[name] = {"successes": sum(r["successes"] for r in rows), "episodes": sum(r["episodes"] for r in rows)}
+        pairs.append({"task": group["task"], "demos": group["demos"], "train_variant": group["train_variant"],
+                      "eval_variant": group["eval_variant"], "method": group["method"], **rates, **counts})
+    name = f"{config.name}_vs_{against.name}"
+    lines = [f"# {config.name} (A) vs {against.name} (B), paired by episode", "",
+             f"Regenerate: `{command}`.", "",
+             f"A: {(config.description or config.name).strip()}", "",
+             f"B: {(against.description or against.name).strip()}", "",
+             "Both on the training seeds both finished; episodes matched by episode seed; p: exact two-sided "
+             "McNemar test on the pooled discordant episodes.", "",
+             "| task | demos | method | A | B | both | only A | only B | neither | McNemar p | per seed (both/A/B/neither) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for pair in pairs:
+        per_seed = "; ".join(f"seed {seed}: {c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}"
+                             for seed, c in pair["seeds"].items())
+        lines.append("| " + " | ".join([pair["task"], str(pair["demos"]), pair["method"],
+                                        format_rate(pair["a"]["successes"], pair["a"]["episodes"]),
+                                        format_rate(pair["b"]["successes"], pair["b"]["episodes"])]
+                                       + [str(pair["pooled"][k]) for k in ("both", "only_a", "only_b", "neither")]
+                                       + [f"{pair['mcnemar_p']:.3f}", per_seed]) + " |")
+    if not pairs:
+        lines.append("")
+        lines.append("(no group of A has a finished counterpart in B yet)")
+    table = "\n".join(lines) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"{name}.json", out / f"{name}.md"]
+    meta = {"command": command, "a": config.source, "b": against.source, "pooling": POOLING}
+    paths[0].write_text(json.dumps({"_meta": meta, "pairs": pairs}, indent=1) + "\n")
+    paths[1].write_text(table)
+    return {"files": [str(p) for p in paths], "pairs": pairs, "table": table}
 
 
 def _matched(groups: list[dict], methods: list[str]) -> tuple[dict[str, float], list[int], int | None]:

@@ -15,6 +15,11 @@ Actions::
     aggregate      write <results>/<name>.json (the config's layout), _per_seed.json,
                    .md and .png from the finished eval cells (pooled rate = total
                    successes / total episodes over seeds, 95 % Wilson intervals).
+    compare        pair this grid (A) with --against B (another config, cells in the same
+                   root) episode by episode: for each task, demos, variant and method both
+                   have, the episodes both / only A / only B / neither solve and the exact
+                   McNemar p; writes <results>/<A>_vs_<B>.json and .md (ablations of a
+                   setting no sweep covers: the demos' expert, a train-sft flag).
     plan           the cells per stage and the estimated wall time on this machine.
     status         done / unfinished / pending cells per stage.
 
@@ -33,7 +38,7 @@ from typing import Literal
 __all__ = ["ExperimentCommandConfig", "run", "add_arguments", "ACTIONS"]
 
 #: The actions of ``talker-rl experiment``.
-ACTIONS = ("run", "aggregate", "plan", "status")
+ACTIONS = ("run", "aggregate", "compare", "plan", "status")
 
 
 @dataclass
@@ -60,20 +65,26 @@ class _Flags:
     """run: aggregate when every cell ran"""
     background: bool = False
     """run: detach, write the log to <root>/<name>.log and return its pid"""
+    against: str = ""
+    """compare: the reference experiment config (B) whose cells --config's (A) are paired with"""
 
 
 @dataclass
 class ExperimentCommandConfig(_Flags):
     """Arguments of ``talker-rl experiment``."""
 
-    action: Literal["run", "aggregate", "plan", "status"] = "run"
-    """what to do: run, aggregate, plan or status"""
+    action: Literal["run", "aggregate", "compare", "plan", "status"] = "run"
+    """what to do: run, aggregate, compare, plan or status"""
 
     def __post_init__(self) -> None:
         if not self.config:
             raise ValueError("config must be set: pass --config experiments/NAME.toml (see docs/experiments.md).")
         if self.action not in ACTIONS:
             raise ValueError(f"Unknown action {self.action!r}. Available: {list(ACTIONS)}.")
+        if self.action == "compare" and not self.against:
+            raise ValueError("compare needs --against experiments/REFERENCE.toml (the grid B that --config is paired with).")
+        if self.against and self.action != "compare":
+            raise ValueError(f"--against is read by compare only, got action {self.action!r}.")
         if self.jobs < 1:
             raise ValueError(f"jobs must be >= 1, got {self.jobs}.")
         if self.threads < 0:
@@ -125,8 +136,8 @@ def run(config: ExperimentCommandConfig) -> dict:
     """The command-line entry: the action of ``config`` on its experiment.
 
     Returns:
-        run: the runner's summary (plus ``"files"`` when aggregated); aggregate:
-        ``{"files"}``; plan: the cost estimate per stage; status: the cell counts per
+        run: the runner's summary (plus ``"files"`` when aggregated); aggregate and
+        compare: ``{"files"}``; plan: the cost estimate per stage; status: the cell counts per
         stage; each with ``"table"`` (printed first).
 
     Raises:
@@ -162,6 +173,14 @@ def run(config: ExperimentCommandConfig) -> dict:
             f"| {stage} | {row['done']} | {row['unfinished']} | {row['pending']} |"
             for stage, row in status["stages"].items()])
         return {**status, "table": table}
+    if config.action == "compare":
+        from talker_rl.experiments import compare_experiments
+
+        words = ["talker-rl", "experiment", "compare", "--config", config.config, "--against", config.against]
+        words += (["--root", config.root] if config.root else []) + (["--results", config.results] if config.results else [])
+        written = compare_experiments(experiment, load_experiment(config.against), root=root, out=results,
+                                      command=shlex.join(words))
+        return {"files": written["files"], "table": written["table"]}
     if config.action == "aggregate":
         written = aggregate(experiment, root=root, out=results, command=config.aggregate_command())
         return {"files": written["files"], "table": written["table"]}
@@ -182,5 +201,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from talker_rl.scripts._args import add_dataclass_arguments
 
     parser.add_argument("action", nargs="?", choices=ACTIONS, default="run",
-                        help="run (default), aggregate, plan or status")
+                        help="run (default), aggregate, compare, plan or status")
     add_dataclass_arguments(parser, _Flags)

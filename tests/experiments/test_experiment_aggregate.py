@@ -153,3 +153,39 @@ def test_paired_counts_match_episodes_by_training_seed_and_episode_seed(tmp_path
     assert mcnemar_exact(5, 15) == mcnemar_exact(15, 5)
     with pytest.raises(ValueError, match="need discordant counts >= 0, got only_a=-1, only_b=2"):
         mcnemar_exact(-1, 2)
+
+
+def test_compare_pairs_two_experiments_cells_of_the_same_group(tmp_path, capsys):
+    from talker_rl.cli import main
+
+    root = tmp_path / "cells"
+    common = dict(layout="main_table", tasks=["testing:point"], methods=["bc"], demos=[3], seeds=[0, 1])
+    changed = tmp_path / "changed.json"
+    changed.write_text(json.dumps({"name": "changed", "train": {"steps": 7}, "root": str(root), **common}))
+    reference = tmp_path / "reference.json"
+    reference.write_text(json.dumps({"name": "reference", "root": str(root), **common}))
+    from talker_rl.experiments import load_experiment
+
+    a, b = _evals(load_experiment(str(changed)), root), _evals(load_experiment(str(reference)), root)
+    assert {c.id for c in a.values()}.isdisjoint(c.id for c in b.values())  # another train-sft setting: other cells
+    _finish_with_episodes(a[("testing:point", "bc", 0, 3)], root, {10: True, 11: True, 12: False, 13: True})
+    _finish_with_episodes(b[("testing:point", "bc", 0, 3)], root, {10: False, 11: True, 12: True, 13: False})
+    _finish_with_episodes(a[("testing:point", "bc", 1, 3)], root, {10: True, 11: False})
+    # B's seed 1 is not finished: only seed 0 is paired
+
+    assert main(["--json", "experiment", "compare", "--config", str(changed), "--against", str(reference),
+                 "--results", str(tmp_path / "results")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["files"][0].endswith("changed_vs_reference.json")
+    written = json.loads((tmp_path / "results" / "changed_vs_reference.json").read_text())
+    [pair] = written["pairs"]
+    assert pair["method"] == "bc" and list(pair["seeds"]) == ["0"]  # JSON keys
+    assert pair["pooled"] == {"both": 1, "only_a": 2, "only_b": 1, "neither": 0}
+    assert pair["a"] == {"successes": 3, "episodes": 4} and pair["b"] == {"successes": 2, "episodes": 4}
+    assert pair["mcnemar_p"] == 1.0
+    assert written["_meta"]["command"].startswith("talker-rl experiment compare --config ")
+    assert "| testing:point | 3 | bc | 3/4 = 75 % [30, 95] | 2/4 = 50 % [15, 85] | 1 | 2 | 1 | 0 | 1.000 | seed 0: 1/2/1/0 |" \
+        in (tmp_path / "results" / "changed_vs_reference.md").read_text()
+    with pytest.raises(SystemExit):
+        main(["experiment", "compare", "--config", str(changed)])
+    assert "compare needs --against experiments/REFERENCE.toml" in capsys.readouterr().err
