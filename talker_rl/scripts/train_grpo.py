@@ -231,11 +231,6 @@ class TrainGRPOConfig:
             )
         if self.ray_address and self.env_backend != "ray":
             raise ValueError(f"ray_address={self.ray_address!r} needs --env-backend ray, got {self.env_backend!r}.")
-        if self.tool_calls and self.env_backend in ("multi", "ray"):
-            raise ValueError(
-                f"--tool-calls runs the tools inside the policy, which --env-backend {self.env_backend} would send to "
-                "the collector workers with its tool backends; use --env-backend serial or parallel with --tool-calls."
-            )
         if self.num_envs and self.num_envs % self.group_size and self.env_backend in ("serial", "parallel"):
             raise ValueError(
                 f"num_envs={self.num_envs} must be a multiple of group_size={self.group_size} (the workers of a "

@@ -56,3 +56,20 @@ def test_tool_calls_need_a_call_head(tmp_path):
             progress=False)
     with pytest.raises(ValueError, match="--evidence none"):
         TrainGRPOConfig(init=str(init), tool_calls=True, evidence="none")
+
+
+@pytest.mark.slow  # ~100 s on 2 shared cores: two runs on MultiSyncCollector workers
+def test_tool_calls_on_the_collector_are_the_same_for_any_worker_count(tmp_path, reach_right):
+    # --env-backend multi: each worker runs the ToolCallingPolicy (call head, then the tools on the calling rows)
+    init = _init(tmp_path)
+    config = dict(init=str(init), iterations=2, tool_calls=True, env_backend="multi", **FAST)
+    one = run(TrainGRPOConfig(out=str(tmp_path / "one"), num_envs=1, **config), progress=False)
+    two = run(TrainGRPOConfig(out=str(tmp_path / "two"), num_envs=2, **config), progress=False)
+    calls = [h["tool_calls_per_episode"] for h in one["history"]]
+    assert calls == [h["tool_calls_per_episode"] for h in two["history"]]
+    assert all(0.0 < c < 2.0 for c in calls), calls  # sampled calls with p = 1/2 at each of 2 decisions
+    assert all(abs(h["mean_reward"] - (h["success_rate"] + 0.1)) < 1e-6 for h in one["history"])
+    first = load_policy(tmp_path / "one" / "policy")["policy"].state_dict()
+    second = load_policy(tmp_path / "two" / "policy")["policy"].state_dict()
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    assert not torch.equal(first["call_head.bias"], load_policy(init)["policy"].call_head.bias)  # the calls trained

@@ -155,5 +155,3 @@ def test_collector_rollouts_train_the_same_weights_for_any_worker_count(init, tm
         TrainGRPOConfig(init=str(init), env_backend="threads")
     with pytest.raises(ValueError, match="needs --env-backend ray"):
         TrainGRPOConfig(init=str(init), ray_address="auto")
-    with pytest.raises(ValueError, match="--tool-calls runs the tools inside the policy"):
-        TrainGRPOConfig(init=str(init), tool_calls=True, env_backend="multi")
