@@ -295,7 +295,7 @@ def annotate_demos(
         target = Path(target)
         if target.exists():
             shutil.rmtree(target)
-        writer = DemoWriter(target, env_name=manifest["env"], seed=manifest["seed"])
+        writer = DemoWriter(target, env_name=manifest["env"], seed=manifest["seed"], expert=manifest.get("expert"))
     stats = DataEngineStats()
     found: list[str] = []
     for index, (record, episode) in enumerate(zip(manifest["episodes"], iter_episodes(source))):

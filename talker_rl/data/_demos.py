@@ -516,12 +516,16 @@ class DemoWriter:
     Keyword Args:
         env_name (str): recorded in the manifest; a resumed run must match it.
         seed (int): base seed; episode ``i`` uses ``seed + i``.
+        expert (dict, optional): how the episodes are played (the scripted
+            expert's options, its noise); recorded in the manifest, and a
+            resumed run must match it. A manifest written without it (older
+            demos) is not checked.
 
     Raises:
-        ValueError: when ``root`` holds episodes of another env or base seed
-            (resuming them would mix two datasets). A manifest that records
-            no episode (left by a run that failed before its first one)
-            does not block another env or seed.
+        ValueError: when ``root`` holds episodes of another env, base seed or
+            expert (resuming them would mix two datasets). A manifest that
+            records no episode (left by a run that failed before its first
+            one) does not block another env, seed or expert.
 
     Examples:
         >>> import tempfile
@@ -539,10 +543,11 @@ class DemoWriter:
         >>> env.close()
     """
 
-    def __init__(self, root: str | Path, *, env_name: str, seed: int) -> None:
+    def __init__(self, root: str | Path, *, env_name: str, seed: int, expert: dict | None = None) -> None:
         self.root = Path(root)
         self.env_name = str(env_name)
         self.seed = int(seed)
+        self.expert = None if expert is None else json.loads(json.dumps(expert))  # as the manifest reads back
         (self.root / _EPISODES).mkdir(parents=True, exist_ok=True)
         manifest = self.root / _MANIFEST
         if manifest.exists():
@@ -555,6 +560,12 @@ class DemoWriter:
                     f"{self.root} holds demos of env={previous.get('env')!r} seed="
                     f"{previous.get('seed')!r}, not env={self.env_name!r} seed={self.seed!r}. "
                     "Use another --out directory or the same --env/--seed to resume."
+                )
+            if (previous.get("episodes") or self.completed()) and "expert" in previous and self.expert is not None \
+                    and previous["expert"] != self.expert:
+                raise ValueError(
+                    f"{self.root} holds demos played with expert options {previous['expert']}, not {self.expert}. "
+                    "Use another --out directory, or the same --expert-* options to resume."
                 )
         # Leftovers of an episode interrupted while being written.
         for partial in (self.root / _EPISODES).glob("*.partial"):
@@ -628,6 +639,8 @@ class DemoWriter:
         manifest = {
             "env": self.env_name,
             "seed": self.seed,
+            **({"expert": self.expert} if self.expert is not None else
+               {"expert": previous["expert"]} if "expert" in previous else {}),
             "episodes": [asdict(r) for r in records],
             "storage_episodes": storage_episodes
             if storage_episodes is not None

@@ -172,6 +172,11 @@ class CollectConfig:
         if not self.out:
             self.out = str(Path("demos") / self.env.replace(":", "-").replace("/", "-"))
 
+    def expert_record(self) -> dict:
+        """How the expert plays, as the demo manifest records it: its non-default options and its noise."""
+        noise = {"noise": self.expert_noise, "noise_correlation": self.expert_noise_correlation} if self.expert_noise else {}
+        return {**self.expert_options(), **noise}
+
     def expert_options(self) -> dict:
         """The robosuite expert options that differ from :class:`RobosuiteExpert`'s defaults."""
         options = {"yaw": self.expert_yaw, "grasp_steps": self.expert_grasp_steps, "descend_tol": self.expert_descend_tol}
@@ -278,7 +283,7 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
 
             expert = PerturbedExpert(expert, sigma=config.expert_noise, correlation=config.expert_noise_correlation)
         moved = check_output(config)
-        writer = DemoWriter(out, env_name=config.env, seed=config.seed)
+        writer = DemoWriter(out, env_name=config.env, seed=config.seed, expert=config.expert_record())
     except BaseException:
         env.close()
         raise

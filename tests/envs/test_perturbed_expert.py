@@ -1,4 +1,5 @@
 """DART noise injection: the env executes the noisy action, the demos store the expert's own."""
+import json
 import math
 
 import numpy as np
@@ -126,3 +127,21 @@ def test_collect_stores_the_expert_labels_and_the_executed_actions(tmp_path):
         CollectConfig(env="testing:point", expert_noise=0.1, collector="multi", workers=2)
     with pytest.raises(ValueError, match=r"expert_noise_correlation must be in \[0, 1\), got 1.5"):
         CollectConfig(env="testing:point", expert_noise=0.1, expert_noise_correlation=1.5)
+
+
+def test_a_resume_with_other_expert_noise_is_refused(tmp_path):
+    out = tmp_path / "noisy"
+    base = dict(env="testing:point", out=str(out), image_size=16, logger="none", videos=0)
+    collect(CollectConfig(episodes=1, expert_noise=0.3, **base), progress=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["expert"] == {"noise": 0.3, "noise_correlation": 0.0}
+    with pytest.raises(ValueError, match=r"holds demos played with expert options \{'noise': 0.3, 'noise_correlation': "
+                                         r"0.0\}, not \{'noise': 0.1, 'noise_correlation': 0.0\}"):
+        collect(CollectConfig(episodes=2, expert_noise=0.1, **base), progress=False)
+    with pytest.raises(ValueError, match=r"expert options \{'noise': 0.3, 'noise_correlation': 0.0\}, not \{\}"):
+        collect(CollectConfig(episodes=2, **base), progress=False)  # no noise is another expert too
+    assert collect(CollectConfig(episodes=2, expert_noise=0.3, **base), progress=False)["new_episodes"] == 1
+    # a manifest written before the field existed is not checked (older demos resume as before)
+    del manifest["expert"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert collect(CollectConfig(episodes=3, expert_noise=0.3, **base), progress=False)["new_episodes"] == 1
