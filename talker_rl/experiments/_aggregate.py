@@ -192,8 +192,9 @@ def compare_experiments(config, against, *, root: str | Path | None = None, out:
     """Pair two experiments' groups of the same task, demos, variants and method, episode by episode.
 
     For ablations that change a setting no sweep covers (the demos' expert, a train-sft
-    flag): ``config`` is the changed grid (A), ``against`` the reference (B), both with
-    cells in ``root``. Writes ``<out>/<A>_vs_<B>.json`` and ``.md``.
+    flag, the demo count): ``config`` is the changed grid (A), ``against`` the reference
+    (B), both with cells in ``root``. When each grid has a single demo count, the counts
+    are not matched (they may be what A changes). Writes ``<out>/<A>_vs_<B>.json`` and ``.md``.
 
     Args:
         config (ExperimentConfig): grid A.
@@ -205,7 +206,7 @@ def compare_experiments(config, against, *, root: str | Path | None = None, out:
         command (str, optional): the command recorded in the files.
 
     Returns:
-        ``{"files", "pairs", "table"}``; each pair: ``task``, ``demos``, ``train_variant``,
+        ``{"files", "pairs", "table"}``; each pair: ``task``, ``demos`` (A's), ``demos_b``, ``train_variant``,
         ``eval_variant``, ``method``, ``a`` / ``b`` (``{"successes", "episodes"}`` on the
         paired seeds), the counts of :func:`paired_comparisons` (``only_a``: A's wins).
     """
@@ -214,10 +215,17 @@ def compare_experiments(config, against, *, root: str | Path | None = None, out:
     if command is None:
         command = shlex.join(["talker-rl", "experiment", "compare", "--config", config.source or "A",
                               "--against", against.source or "B"])
-    reference = {(*_row_key(g), g["method"]): g for g in collect_groups(against, root=root)}
+    # one demo count on each side: the count may be what the ablation changes, so it is not matched
+    single = len(config.demos) == 1 and len(against.demos) == 1
+
+    def match(group: dict) -> tuple:
+        key = (*_row_key(group), group["method"])
+        return key[:1] + key[2:] if single else key
+
+    reference = {match(g): g for g in collect_groups(against, root=root)}
     pairs = []
     for group in collect_groups(config, root=root):
-        other = reference.get((*_row_key(group), group["method"]))
+        other = reference.get(match(group))
         if other is None:
             continue
         counts = _paired_counts(root, _cells(group), _cells(other))
@@ -227,7 +235,8 @@ def compare_experiments(config, against, *, root: str | Path | None = None, out:
         for name, g in (("a", group), ("b", other)):
             rows = [g["seeds"][s] for s in counts["seeds"]]
             rates[name] = {"successes": sum(r["successes"] for r in rows), "episodes": sum(r["episodes"] for r in rows)}
-        pairs.append({"task": group["task"], "demos": group["demos"], "train_variant": group["train_variant"],
+        pairs.append({"task": group["task"], "demos": group["demos"], "demos_b": other["demos"],
+                      "train_variant": group["train_variant"],
                       "eval_variant": group["eval_variant"], "method": group["method"], **rates, **counts})
     name = f"{config.name}_vs_{against.name}"
     lines = [f"# {config.name} (A) vs {against.name} (B), paired by episode", "",
@@ -236,12 +245,13 @@ def compare_experiments(config, against, *, root: str | Path | None = None, out:
              f"B: {(against.description or against.name).strip()}", "",
              "Both on the training seeds both finished; episodes matched by episode seed; p: exact two-sided "
              "McNemar test on the pooled discordant episodes.", "",
-             "| task | demos | method | A | B | both | only A | only B | neither | McNemar p | per seed (both/A/B/neither) |",
+             "| task | demos (A / B) | method | A | B | both | only A | only B | neither | McNemar p | per seed (both/A/B/neither) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for pair in pairs:
         per_seed = "; ".join(f"seed {seed}: {c['both']}/{c['only_a']}/{c['only_b']}/{c['neither']}"
                              for seed, c in pair["seeds"].items())
-        lines.append("| " + " | ".join([pair["task"], str(pair["demos"]), pair["method"],
+        demos = str(pair["demos"]) if pair["demos"] == pair["demos_b"] else f"{pair['demos']} / {pair['demos_b']}"
+        lines.append("| " + " | ".join([pair["task"], demos, pair["method"],
                                         format_rate(pair["a"]["successes"], pair["a"]["episodes"]),
                                         format_rate(pair["b"]["successes"], pair["b"]["episodes"])]
                                        + [str(pair["pooled"][k]) for k in ("both", "only_a", "only_b", "neither")]

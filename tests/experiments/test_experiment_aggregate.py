@@ -189,3 +189,22 @@ def test_compare_pairs_two_experiments_cells_of_the_same_group(tmp_path, capsys)
     with pytest.raises(SystemExit):
         main(["experiment", "compare", "--config", str(changed)])
     assert "compare needs --against experiments/REFERENCE.toml" in capsys.readouterr().err
+
+
+def test_compare_pairs_grids_of_one_demo_count_each_across_counts(tmp_path):
+    from talker_rl.experiments import compare_experiments
+
+    root = tmp_path / "cells"
+    common = dict(layout="main_table", tasks=["testing:point"], methods=["bc"], seeds=[0], root=str(root))
+    more, fewer = ExperimentConfig(name="more", demos=[5], **common), ExperimentConfig(name="fewer", demos=[3], **common)
+    _finish_with_episodes(_evals(more, root)[("testing:point", "bc", 0, 5)], root, {1: True, 2: True})
+    _finish_with_episodes(_evals(fewer, root)[("testing:point", "bc", 0, 3)], root, {1: False, 2: True})
+    written = compare_experiments(more, fewer, root=root, out=tmp_path / "results")
+    [pair] = written["pairs"]
+    assert (pair["demos"], pair["demos_b"]) == (5, 3) and pair["pooled"] == {"both": 1, "only_a": 1, "only_b": 0,
+                                                                           "neither": 0}
+    assert "| testing:point | 5 / 3 | bc | 2/2 = 100 % [34, 100] | 1/2 = 50 % [9, 91] | 1 | 1 | 0 | 0 | 1.000 |" \
+        in written["table"]
+    # two counts on one side: the counts are matched (5 has no counterpart among 3 and 7)
+    several = ExperimentConfig(name="several", demos=[3, 7], **{**common, "layout": "generic"})
+    assert compare_experiments(more, several, root=root, out=tmp_path / "results")["pairs"] == []
