@@ -38,6 +38,7 @@ __all__ = [
     "SEED_TAG_KEY",
     "STEP_TAG_KEY",
     "EXPERT_ACTION_KEY",
+    "EXECUTED_ACTION_KEY",
     "ENSEMBLE_PREDICTIONS_KEY",
     "ENSEMBLE_VALID_KEY",
     "ACTION_IS_PAD_KEY",
@@ -344,8 +345,11 @@ ENSEMBLE_VALID_KEY: NestedKey = (ENSEMBLE_KEY, "valid")
 SEED_TAG_KEY: NestedKey = "scheduled_seed"
 #: Observation entry of ``ScheduledSeeds``, int64 ``[1]``: steps since the episode's reset.
 STEP_TAG_KEY: NestedKey = "scheduled_step"
-#: Observation entry of ``ExpertAction``: the scripted expert's next action.
+#: Observation entry of ``ExpertAction``: the scripted expert's next action (also where ``PerturbedExpert``
+#: keeps the expert's own action before ``relabel`` makes it the stored ``"action"``).
 EXPERT_ACTION_KEY: NestedKey = "expert_action"
+#: The action a ``PerturbedExpert`` rollout executed (expert action plus noise), after ``relabel``.
+EXECUTED_ACTION_KEY: NestedKey = "executed_action"
 
 
 # -- GRPO stage (talker_rl.objectives.GRPOLoss) ----------------------------

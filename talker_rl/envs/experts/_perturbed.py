@@ -8,12 +8,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from talker_rl import schema
 from talker_rl.envs.experts._base import ScriptedExpert
 
-__all__ = ["PerturbedExpert", "EXPERT_LABEL_KEY"]
-
-EXPERT_LABEL_KEY: NestedKey = "expert_action"
-"""Where :class:`PerturbedExpert` keeps the expert's own (clean) action."""
+__all__ = ["PerturbedExpert", "relabel"]
 
 
 class PerturbedExpert:
@@ -45,7 +43,7 @@ class PerturbedExpert:
             Default all but the last (the gripper command in every env here,
             left clean so that grasps stay intact).
         label_key (NestedKey): where the clean action goes. Default
-            :data:`EXPERT_LABEL_KEY`.
+            :data:`~talker_rl.schema.EXPERT_ACTION_KEY`.
         seed (int): the generator's seed until :meth:`start_episode`. Default 0.
 
     Raises:
@@ -73,7 +71,7 @@ class PerturbedExpert:
         sigma: float = 0.2,
         correlation: float = 0.0,
         dims: Sequence[int] | None = None,
-        label_key: NestedKey = EXPERT_LABEL_KEY,
+        label_key: NestedKey = schema.EXPERT_ACTION_KEY,
         seed: int = 0,
     ) -> None:
         if not sigma >= 0:
@@ -123,9 +121,9 @@ class PerturbedExpert:
 def relabel(
     trajectory: TensorDictBase,
     *,
-    action_key: NestedKey = "action",
-    label_key: NestedKey = EXPERT_LABEL_KEY,
-    executed_key: NestedKey = "executed_action",
+    action_key: NestedKey = schema.ACTION_KEY,
+    label_key: NestedKey = schema.EXPERT_ACTION_KEY,
+    executed_key: NestedKey = schema.EXECUTED_ACTION_KEY,
 ) -> TensorDictBase:
     """Make a :class:`PerturbedExpert` rollout's labels its actions, in place; return it.
 
