@@ -11,6 +11,8 @@ evaluation reads it from the checkpoint itself, never from the demos' folder.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import hashlib
 import json
 import logging
@@ -319,21 +321,27 @@ def read_evidence_record(policy_dir: str | Path) -> dict | None:
     return record
 
 
-def load_policy(checkpoint: str | Path) -> dict:
-    """Load a checkpoint and its evidence record.
+def load_policy(checkpoint: str | Path | Sequence[str | Path]) -> dict:
+    """Load a checkpoint and its evidence record (or several, as one ensemble).
 
     Args:
         checkpoint: a ``train-sft`` output dir, its ``policy/`` dir, a
-            ``checkpoints/step_N`` dir, or any ``InContextVLA.save_pretrained`` dir.
+            ``checkpoints/step_N`` dir, or any ``InContextVLA.save_pretrained`` dir;
+            or a list of them: a :class:`~talker_rl.modules.PolicyEnsemble` of
+            their policies, whose records must agree on kind, env, image size and
+            evidence config (policies of one recipe, e.g. its training seeds).
 
     Returns:
         ``{"policy": InContextVLA (eval mode), "path", "record" (dict or None),
         "kind" (from the record; ``"gen-cot"`` for a generating policy; None
-        without record), "env", "image_size", "evidence" (dict or None)}``.
+        without record), "env", "image_size", "evidence" (dict or None)}``;
+        for a list, ``"policy"`` is the ensemble, ``"path"`` and the record
+        fields are the first checkpoint's and ``"members"`` lists every policy dir.
 
     Raises:
         FileNotFoundError: when the path does not exist or holds no checkpoint.
-        ValueError: when the checkpoint is corrupt (unreadable config, weights or record).
+        ValueError: when the checkpoint is corrupt (unreadable config, weights or record),
+            for an empty list, or for listed checkpoints whose records or policies disagree.
 
     Examples:
         >>> load_policy("runs/nothing")  # doctest: +IGNORE_EXCEPTION_DETAIL
@@ -344,6 +352,8 @@ def load_policy(checkpoint: str | Path) -> dict:
 
     from talker_rl.modules import InContextVLA
 
+    if not isinstance(checkpoint, (str, Path)):
+        return _load_ensemble(list(checkpoint))
     policy_dir = find_policy_dir(checkpoint)
     try:
         policy = InContextVLA.from_pretrained(policy_dir)
@@ -368,6 +378,30 @@ def load_policy(checkpoint: str | Path) -> dict:
         "image_size": None if record is None else record.get("image_size"),
         "evidence": None if record is None else record.get("evidence"),
     }
+
+
+def _load_ensemble(checkpoints: list) -> dict:
+    """:func:`load_policy` of several checkpoints: one PolicyEnsemble of their policies."""
+    from talker_rl.modules import PolicyEnsemble
+
+    if not checkpoints:
+        raise ValueError("checkpoint is an empty list; pass one checkpoint or several (an ensemble).")
+    loaded = [load_policy(str(path)) for path in checkpoints]
+    first = loaded[0]
+    for other in loaded[1:]:
+        for field in ("kind", "env", "image_size", "evidence"):
+            if other.get(field) != first.get(field):
+                raise ValueError(
+                    f"checkpoint {other['path']!r} has {field}={other.get(field)!r} but {first['path']!r} has "
+                    f"{field}={first.get(field)!r}; an ensemble is evaluated under one protocol: pass checkpoints "
+                    "trained the same way (e.g. one recipe's training seeds)."
+                )
+    try:
+        ensemble = PolicyEnsemble([item["policy"] for item in loaded])
+    except ValueError as error:
+        paths = [item["path"] for item in loaded]
+        raise ValueError(f"checkpoints {paths} cannot act as one ensemble: {error}") from error
+    return {**first, "policy": ensemble.eval(), "members": [item["path"] for item in loaded]}
 
 
 def save_policy(policy, directory: str | Path, record: dict) -> Path:

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -105,7 +105,7 @@ class PolicyFactory:
     """Picklable builder of the evaluation policy, called in each collector worker: loads the checkpoint there.
 
     Args:
-        checkpoint (str or Path): see :func:`~talker_rl.evaluation.load_policy`.
+        checkpoint (str, Path or a list of them): see :func:`~talker_rl.evaluation.load_policy`.
 
     Keyword Args:
         caption_mode (str): ``"pipeline"``, ``"empty"`` or ``"generate"``
@@ -131,7 +131,7 @@ class PolicyFactory:
 
     def __init__(
         self,
-        checkpoint: str | Path,
+        checkpoint: str | Path | Sequence[str | Path],
         *,
         caption_mode: Literal["pipeline", "empty", "generate"] = "pipeline",
         execute: int | None = None,
@@ -139,7 +139,8 @@ class PolicyFactory:
         device: str | torch.device = "cpu",
         torch_threads: int = 0,
     ) -> None:
-        self.checkpoint = str(checkpoint)
+        # a list: the checkpoints of an ensemble (load_policy), each loaded in the worker
+        self.checkpoint = str(checkpoint) if isinstance(checkpoint, (str, Path)) else [str(c) for c in checkpoint]
         self.caption_mode = caption_mode
         self.execute = execute
         self.decision_steps = decision_steps
@@ -361,7 +362,7 @@ def _env_time(episode: TensorDictBase) -> tuple[float, int]:
 
 
 def evaluate_on_collector(
-    checkpoint: str | Path,
+    checkpoint: str | Path | Sequence[str | Path],
     *,
     env: str = "",
     episodes: int = 10,
@@ -390,7 +391,7 @@ def evaluate_on_collector(
     """Evaluate a checkpoint over seeded episodes on torchrl's collectors (see the module docstring).
 
     Args:
-        checkpoint: see :func:`~talker_rl.evaluation.load_policy`.
+        checkpoint: see :func:`~talker_rl.evaluation.load_policy` (a list: an ensemble of its policies).
 
     Keyword Args:
         env (str): env name(s), comma-separated (default: the training env of the evidence record).
@@ -462,7 +463,7 @@ def evaluate_on_collector(
     device, loaded, names, mode, policy = setup.device, setup.loaded, setup.names, setup.mode, setup.policy
     size, execute, evidence_config = setup.size, setup.execute, setup.evidence_config
     ensemble = None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble))
-    factory = PolicyFactory(loaded["path"], caption_mode=mode,
+    factory = PolicyFactory(loaded.get("members") or loaded["path"], caption_mode=mode,
                             execute=None if temporal_ensemble is not None else execute,
                             decision_steps=1 if temporal_ensemble is not None else None, device=device,
                             torch_threads=torch_threads)

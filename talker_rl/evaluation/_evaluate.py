@@ -46,7 +46,7 @@ from __future__ import annotations
 import functools
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -230,6 +230,8 @@ class _Setup:
             "evidence": self.evidence_config,
             "decision_every": self.execute if self.mode == "pipeline" else None,
             "image_size": list(self.size) if isinstance(self.size, tuple) else (self.size or None),
+            # the policy dirs of an ensemble (the mean of their action distributions acts); None: one policy
+            "ensemble": self.loaded.get("members"),
         }
 
 
@@ -303,7 +305,7 @@ def _prepare(checkpoint, *, env: str, episodes: int, wait_steps: int, max_steps:
 
 
 def evaluate(
-    checkpoint: str | Path,
+    checkpoint: str | Path | Sequence[str | Path],
     *,
     env: str = "",
     episodes: int = 10,
@@ -328,7 +330,7 @@ def evaluate(
     """Evaluate a checkpoint over seeded episodes of one or more tasks (see the module docstring).
 
     Args:
-        checkpoint: see :func:`~talker_rl.evaluation.load_policy`.
+        checkpoint: see :func:`~talker_rl.evaluation.load_policy` (a list: an ensemble of its policies).
 
     Keyword Args:
         env (str): env name(s), comma-separated (default: the training env of the evidence record).

@@ -11,6 +11,8 @@
 * :func:`load_default_tokenizer` -- the offline BPE tokenizer shipped with the package.
 * :class:`PatchImageEncoder`, :class:`HFVisionEncoder` -- image tokens.
 * :class:`NumberEmbedding` -- value-aware offsets of number tokens (readable coordinates).
+* :class:`PolicyEnsemble` -- several trained policies acting on the mean of their
+  action-bin distributions (an ensemble of training seeds).
 * :class:`ToolCallingPolicy` -- policy-driven tool calls: the policy's call
   token decides per row whether the evidence tools run before it acts.
 * :func:`parse_tool_call`, :func:`format_tool_call`, :class:`ToolCallRecord`
@@ -29,6 +31,7 @@ from talker_rl.schema import (
 )
 from talker_rl.modules._numbers import NumberEmbedding, number_token_values
 from talker_rl.modules._policy import InContextVLA, default_backbone_config
+from talker_rl.modules._ensemble import PolicyEnsemble
 from talker_rl.modules._tool_calls import ToolCallingPolicy
 from talker_rl.modules._call_schema import (
     CallTargetFromCaption,
@@ -73,6 +76,7 @@ from talker_rl.modules._vision import (
 
 __all__ = [
     "InContextVLA",
+    "PolicyEnsemble",
     "default_backbone_config",
     "PromptBuilder",
     "PromptTransform",

@@ -853,6 +853,38 @@ class InContextVLA(VLAWrapperBase):
         weights = torch.where(near, probs, torch.zeros_like(probs))
         return (weights * centres).sum(-1) / weights.sum(-1).clamp_min(1e-12)
 
+    def acting_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The action logits ``[*B, H, A, num_bins]`` of an acting pass, without sampling or decoding.
+
+        The prompt is built from the tensordict's instruction and caption as
+        :meth:`forward` builds it (never teacher-forced from stored prompts);
+        :class:`~talker_rl.modules.PolicyEnsemble` mixes these.
+
+        Raises:
+            ValueError: for a policy that generates its evidence (``evidence="generate"``): its
+                logits depend on the text it writes; call :meth:`forward`.
+
+        Examples:
+            >>> from tensordict import TensorDict
+            >>> policy = InContextVLA(action_dim=2, chunk_size=3, num_bins=8, hidden_size=32, num_layers=1,
+            ...                       num_heads=2, image_patch_size=8, image_grid_size=2)
+            >>> td = TensorDict({("observation", "image"): torch.zeros(3, 16, 16, dtype=torch.uint8),
+            ...                  "language_instruction": "lift the cube", "caption": ""})
+            >>> print(tuple(policy.acting_logits(td).shape))
+            (3, 2, 8)
+        """
+        if self.evidence == "generate":
+            raise ValueError(
+                "acting_logits needs a policy that reads its evidence; this one generates it (evidence='generate'): "
+                "call forward, which writes the evidence and then acts."
+            )
+        teacher_forced, want_call = self._teacher_forced, self._want_call
+        self._teacher_forced, self._want_call = False, False
+        try:
+            return self._action_logits(tensordict)
+        finally:
+            self._teacher_forced, self._want_call = teacher_forced, want_call
+
     # -- Gen-CoT ----------------------------------------------------------------------------
     @torch.no_grad()
     def _generate_and_act(self, images, states, instructions):

@@ -80,6 +80,8 @@ class EvalConfig:
 
     policy: str = ""
     """checkpoint: a train-sft output dir, its policy/ dir, or a checkpoints/step_N dir (required)"""
+    ensemble: list[str] = field(default_factory=list)
+    """more checkpoints acting with --policy as one ensemble: the mean of their action-bin distributions decides (e.g. the other training seeds of one recipe; their records must agree)"""
     env: str = ""
     """env name(s), comma-separated, one task each (default: the env of the training demos)"""
     episodes: int = 10
@@ -165,6 +167,8 @@ class EvalConfig:
         from talker_rl.evaluation._evaluate import override_evidence
 
         resolve_device(self.device, argument="--device")
+        if isinstance(self.ensemble, str):
+            self.ensemble = [self.ensemble]
         if isinstance(self.evidence_override, str):
             self.evidence_override = [self.evidence_override]
         override_evidence({}, parse_evidence_overrides(self.evidence_override))  # fields and values, early
@@ -186,8 +190,9 @@ def run(config: EvalConfig) -> dict:
         run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir
         label = (config.env or "default").replace(":", "-").replace(",", "+")
         out = str(run_dir / f"eval-{label}-seed{config.seed}")
-    skip = ("policy", "out", "threads", "env_backend", "temporal_ensemble", "evidence_override", "collector",
-            "workers", "ray_address")
+    skip = ("policy", "ensemble", "out", "threads", "env_backend", "temporal_ensemble", "evidence_override",
+            "collector", "workers", "ray_address")
+    checkpoint = [config.policy, *config.ensemble] if config.ensemble else config.policy
     options = {k: v for k, v in asdict(config).items() if k not in skip}
     ensemble = config.temporal_ensemble if config.temporal_ensemble >= 0 else None
     if config.collector:
@@ -195,11 +200,11 @@ def run(config: EvalConfig) -> dict:
 
         options = {k: v for k, v in options.items() if k not in ("num_envs", "videos", "video_scale")}
         results = evaluate_on_collector(
-            config.policy, out=out, progress=True, backend=config.collector, workers=config.workers,
+            checkpoint, out=out, progress=True, backend=config.collector, workers=config.workers,
             ray_address=config.ray_address or None, temporal_ensemble=ensemble,
             evidence_overrides=parse_evidence_overrides(config.evidence_override), **options)
         return {**{k: v for k, v in results.items() if k != "episodes"}, "results": str(Path(out) / "results.json")}
-    results = evaluate(config.policy, out=out, progress=True, backend=config.env_backend, temporal_ensemble=ensemble,
+    results = evaluate(checkpoint, out=out, progress=True, backend=config.env_backend, temporal_ensemble=ensemble,
                        evidence_overrides=parse_evidence_overrides(config.evidence_override), **options)
     summary = {k: v for k, v in results.items() if k != "episodes"}
     summary["results"] = str(Path(out) / "results.json")
