@@ -2,10 +2,13 @@
 
 Layout of ``<root>/<cell-id>/``:
     ``cell.json``   written first: the stage, the exact ``talker-rl`` command, every
-                    field of its config, the input cells, the grid labels.
+                    field of its config, the input cells, the grid labels, and the CPU
+                    kernels it runs on (:func:`talker_rl._kernels.cpu_kernels`: a seeded
+                    cell repeats its numbers on the same kernels).
     ``out/``        what the command writes (demos, annotated demos, the train-sft run,
                     the evaluation's ``results.json``).
-    ``done.json``   written last, atomically (temporary file, fsync, rename): the result.
+    ``done.json``   written last, atomically (temporary file, fsync, rename): the result
+                    (and the kernels again).
                     Only cells with it count; aggregation reads it (and, for the
                     paired comparison, a finished eval cell's ``out/results.json``).
 
@@ -28,6 +31,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from talker_rl._kernels import cpu_kernels
 from talker_rl.experiments._plan import STAGES, Cell, plan_cells
 
 __all__ = ["run_experiment", "read_done", "cell_state", "experiment_status", "run_cell", "DONE_FILE", "CELL_FILE"]
@@ -139,14 +143,20 @@ def run_cell(cell: Cell, root: str | Path, *, progress: bool = False) -> dict:
     for need in cell.needs:
         if read_done(root / need, need) is None:
             raise RuntimeError(f"cell {cell.id} needs {need}, which is not done.")
-    record = _cell_record(cell)
+    record = {**_cell_record(cell), "kernels": cpu_kernels()}
     if directory.exists():
         keep = False
         if cell.stage == "train":
             try:
-                keep = json.loads((directory / CELL_FILE).read_text())["config"] == cell.config
+                previous = json.loads((directory / CELL_FILE).read_text())
+                keep = previous["config"] == cell.config
             except (OSError, json.JSONDecodeError, KeyError, TypeError):
                 keep = False
+            if keep and previous.get("kernels", record["kernels"]) != record["kernels"]:
+                # resuming is still exact up to the checkpoint; the steps after it run on other kernels
+                _log.warning("cell %s started on other CPU kernels (%s) than this process runs (%s): the resumed "
+                             "steps will not repeat the first run's floats", cell.id, previous["kernels"],
+                             record["kernels"])
         if not keep:
             shutil.rmtree(directory)
         _event(root, cell.id, "resumed" if keep else "cleaned")
@@ -163,7 +173,7 @@ def run_cell(cell: Cell, root: str | Path, *, progress: bool = False) -> dict:
         raise
     seconds = time.perf_counter() - tick
     done = {"id": cell.id, "stage": cell.stage, "command": cell.command, "labels": cell.labels,
-            "result": result, "seconds": seconds, "finished": _now()}
+            "result": result, "seconds": seconds, "finished": _now(), "kernels": record["kernels"]}
     _atomic_json(directory / DONE_FILE, done)
     _event(root, cell.id, "done", seconds=round(seconds, 3))
     return done
