@@ -11,13 +11,12 @@ evaluation reads it from the checkpoint itself, never from the demos' folder.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import hashlib
 import json
 import logging
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
