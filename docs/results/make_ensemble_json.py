@@ -78,7 +78,7 @@ def main() -> None:
         "episodes_solved_by_k_members": {str(k): {"episodes": by_k[k], "ensemble_successes": ensemble_by_k[k]}
                                          for k in range(len(own) + 1)},
         "protocol": {k: ensemble["protocol"].get(k) for k in _PROTOCOL},
-        "task": ",".join(ensemble.get("tasks", [])) if isinstance(ensemble.get("tasks"), list) else ensemble.get("tasks"),
+        "task": ",".join(ensemble["tasks"]),  # results.json: {task: summary}
         "command": args.command,
         "member_command": args.member_command,
         "regenerate": "python docs/results/make_ensemble_json.py " + " ".join([args.name, args.ensemble, *args.members])
