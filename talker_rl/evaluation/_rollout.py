@@ -335,26 +335,49 @@ class EvalPolicy(TensorDictModuleBase):
         return tensordict
 
 
+class _Recording:
+    """The steps a :class:`StepRecorder` keeps, shared with its clones."""
+
+    def __init__(self) -> None:
+        self.steps: list[TensorDictBase] = []
+        self.final: TensorDictBase | None = None
+
+
 class StepRecorder(Transform):
     """Keep every env step of the current episode (for videos): place it before :class:`ChunkExecution`.
 
     ``steps`` holds the input of each step (observation, evidence, caption and
     action, ``"next"`` excluded) and ``final`` the last observation; both are
     cleared at reset.
+
+    The inner steps of a chunk run through torchrl's ``Transform.parent`` of
+    :class:`ChunkExecution`, which holds shallow clones of the transforms
+    before it: the recording lives in one object that the clones share and
+    that a reset clears in place, so every executed step is kept, in every
+    episode (rebinding the list at reset recorded only the decision steps
+    after the first episode).
     """
 
     def __init__(self) -> None:
         super().__init__(in_keys=[], out_keys=[])
-        self.steps: list[TensorDictBase] = []
-        self.final: TensorDictBase | None = None
+        self._recording = _Recording()
+
+    @property
+    def steps(self) -> list[TensorDictBase]:
+        return self._recording.steps
+
+    @property
+    def final(self) -> TensorDictBase | None:
+        return self._recording.final
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        self.steps.append(tensordict.exclude("next").clone())
-        self.final = next_tensordict.clone()
+        self._recording.steps.append(tensordict.exclude("next").clone())
+        self._recording.final = next_tensordict.clone()
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        self.steps, self.final = [], tensordict_reset.clone()
+        self._recording.steps.clear()  # in place: the clones of the chunk's inner steps share the list
+        self._recording.final = tensordict_reset.clone()
         return tensordict_reset
 
 

@@ -106,3 +106,26 @@ def test_wait_steps_keep_keyframes_on_the_policys_decisions(wait_steps):
     assert [t for t, k in enumerate(keyframes) if k] == ([0, 4] if wait_steps == 0 else [0, wait_steps, wait_steps + 4])
     with pytest.raises(ValueError, match=r"wait_steps must be >= 0, got -1"):
         make_eval_env(point_env, wait_steps=-1)
+
+
+def test_step_recorder_keeps_every_step_of_every_episode():
+    """The chunk's inner steps run through clones of the transforms before ChunkExecution (torchrl's
+    ``Transform.parent``): the recorder keeps every executed step in every episode, not only the first's
+    (before the fix, episodes after the first kept one step per decision: 3 of 8 here)."""
+    actor = TensorDictModule(lambda state: torch.tensor([0.5, 0.0, 0.0, -1.0]).expand(*state.shape[:-1], 3, 4).clone(),
+                             in_keys=[schema.STATE_KEY], out_keys=[schema.ACTION_CHUNK_KEY])
+    env, workers = make_eval_env(functools.partial(point_env, 8), num_envs=1, record=True)
+    recorded = []
+
+    def on_episode(index, worker):
+        recorder = next(t for t in worker.transform if type(t).__name__ == "StepRecorder")
+        recorded.append([int(s["step_count"].reshape(-1)[0]) for s in recorder.steps])
+
+    try:
+        rows = run_episodes(env, workers, EvalPolicy(actor, caption_mode="empty"), seeds=[7, 8, 9], max_steps=8,
+                            on_episode=on_episode)
+    finally:
+        env.close()
+    assert [row["steps"] for row in rows] == [8, 8, 8]
+    # each step's input step count, in order: the reset's 0, then one per executed action
+    assert recorded == [list(range(8))] * 3
