@@ -6,7 +6,8 @@
   exact ``talker-rl`` command; equal work has the same cell id in every experiment.
 * :func:`run_experiment`: runs the unfinished cells, one folder per cell with a
   ``done.json`` written last; killed at any moment and started again, it redoes only the
-  unfinished cells.
+  unfinished cells; :func:`run_when_ready` starts each cell as soon as the cells it
+  needs are done (``jobs`` at a time).
 * :func:`aggregate`: JSON, markdown tables and PNG plots of the finished eval cells.
 * :func:`estimate_cost`: the plan's wall time from measured unit costs.
 """
@@ -36,11 +37,12 @@ from talker_rl.experiments._runner import (
     read_done,
     run_cell,
     run_experiment,
+    run_when_ready,
 )
 
 __all__ = [
     "ExperimentConfig", "MethodSpec", "METHODS", "LAYOUTS", "EVAL_OVERRIDABLE", "MISSING_EVAL_OPTIONS",
     "load_experiment", "Cell", "plan_cells", "cell_command", "estimate_cost", "DEFAULT_COSTS", "STAGES",
-    "run_experiment", "run_cell", "read_done", "cell_state", "experiment_status", "DONE_FILE", "CELL_FILE",
+    "run_experiment", "run_when_ready", "run_cell", "read_done", "cell_state", "experiment_status", "DONE_FILE", "CELL_FILE",
     "aggregate", "collect_groups", "compare_experiments", "format_rate", "paired_comparisons", "POOLING",
 ]

@@ -9,8 +9,10 @@ Actions::
                    written last. Killed at any moment and started again, it redoes
                    only the unfinished cells (a half-written cell is removed and
                    redone, never counted; a train cell resumes from train-sft's
-                   latest intact checkpoint). --jobs N: N cells of a stage at a
-                   time, one process each; --background: detach, log to
+                   latest intact checkpoint). --jobs N: N cells at a time, one
+                   process each, each started once the cells it needs are done
+                   (an eval cell does not wait for the other train cells);
+                   --background: detach, log to
                    <root>/<name>.log, return the pid at once.
     aggregate      write <results>/<name>.json (the config's layout), _per_seed.json,
                    .md and .png from the finished eval cells (pooled rate = total
@@ -52,7 +54,7 @@ class _Flags:
     results: str = ""
     """folder of the aggregated files (default: the config's results, docs/results)"""
     jobs: int = 1
-    """cells of a stage run at the same time, one process each (1: in this process)"""
+    """cells run at the same time, one process each, each once the cells it needs are done (1: in this process)"""
     threads: int = 1
     """torch threads of each worker process (--jobs > 1 or --isolate; 0: torch's default)"""
     isolate: bool = True

@@ -15,9 +15,10 @@ Layout of ``<root>/<cell-id>/``:
 A cell folder without ``done.json`` is the leftover of a killed or failed run: it is
 removed and the cell redone, except a train cell whose ``cell.json`` is unchanged,
 which train-sft resumes from its latest intact checkpoint (its documented resume:
-the same weights as an uninterrupted run, also after a ``SIGKILL``). Cells run stage
-by stage (collect, annotate, train, eval); ``jobs > 1`` runs the cells of a stage in
-that many processes (forkserver). Another runner on the same root is refused
+the same weights as an uninterrupted run, also after a ``SIGKILL``). A cell runs once
+the cells it needs are done (collect before annotate before train before eval); ``jobs > 1``
+runs that many cells at a time in worker processes (forkserver), an eval cell starting as
+soon as its own train cell is done, while other train cells still run. Another runner on the same root is refused
 (``<root>/.runner.lock``). Every start, finish, failure and clean-up is appended to
 ``<root>/events.jsonl``.
 """
@@ -269,16 +270,89 @@ class _Lock:
         self.stream.close()
 
 
+def _finished_future(call):
+    """A done Future holding ``call()``'s result or exception (the in-process path of :func:`run_when_ready`)."""
+    from concurrent.futures import Future
+
+    future = Future()
+    try:
+        future.set_result(call())
+    except Exception as error:
+        future.set_exception(error)
+    return future
+
+
+def run_when_ready(cells, done: set, submit, *, jobs: int, keep_going: bool = False, on_finish=None,
+                   raise_first: bool = False) -> tuple[list, dict, list]:
+    """Start each cell as soon as every cell it needs is done, at most ``jobs`` at a time, in plan order.
+
+    A cell of a later stage does not wait for the whole earlier stage: an eval cell starts when its
+    own train cell is done, while other train cells still run (a stage-by-stage runner leaves
+    ``jobs - 1`` processes idle behind the slowest cell of every stage). Among the cells that could
+    start, the earliest in ``cells`` (plan order: stage, then grid order) goes first.
+
+    Args:
+        cells (list of Cell): the cells to run (not done), in plan order.
+        done (set): ids of the finished cells; the cells finished here are added.
+        submit (callable): ``submit(cell) -> concurrent.futures.Future`` of the cell's run.
+
+    Keyword Args:
+        jobs (int): cells running at the same time.
+        keep_going (bool): after a failure, still start the cells that do not need the failed one
+            (otherwise start nothing more and wait for the running ones).
+        on_finish (callable, optional): called with each cell that finished (done or failed).
+        raise_first (bool): re-raise a failure at once (the in-process path without ``keep_going``).
+
+    Returns:
+        ``(ran, failed, skipped)``: the ids done here in finishing order, ``{id: error}``, and the ids
+        never started (a cell they need failed, or the run stopped at a failure).
+    """
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    pending = list(cells)
+    running: dict = {}
+    ran: list = []
+    failed: dict = {}
+    stopped = False
+    while True:
+        if not stopped:
+            for cell in list(pending):
+                if len(running) >= jobs:
+                    break
+                if all(need in done for need in cell.needs):
+                    pending.remove(cell)
+                    running[submit(cell)] = cell
+        if not running:
+            break
+        finished, _ = wait(running, return_when=FIRST_COMPLETED)
+        for future in sorted(finished, key=lambda f: cells.index(running[f])):
+            cell = running.pop(future)
+            error = future.exception()
+            if error is None:
+                done.add(cell.id)
+                ran.append(cell.id)
+            else:
+                failed[cell.id] = f"{type(error).__name__}: {error}"
+                _log.error("cell %s failed: %s", cell.id, failed[cell.id])
+                if raise_first and not keep_going:
+                    raise error
+                stopped = stopped or not keep_going
+            if on_finish is not None:
+                on_finish(cell)
+    return ran, failed, [cell.id for cell in pending]
+
+
 def run_experiment(config, *, root: str | Path | None = None, jobs: int = 1, until: str = "eval",
                    keep_going: bool = False, progress: bool = True, threads: int = 1, isolate: bool = False) -> dict:
-    """Run every unfinished cell of an experiment, stage by stage; finished cells are not touched.
+    """Run every unfinished cell of an experiment, each once the cells it needs are done; finished cells are not touched.
 
     Args:
         config (ExperimentConfig): the grid.
 
     Keyword Args:
         root (str | Path, optional): the cells' folder (default: ``config.root``).
-        jobs (int): cells of a stage run at the same time, one process each. Default 1.
+        jobs (int): cells run at the same time, one process each (with ``jobs > 1`` a cell starts as soon
+            as the cells it needs are done, whatever their stage: :func:`run_when_ready`). Default 1.
         until (str): the last stage to run (``"collect"``, ``"annotate"``, ``"train"`` or ``"eval"``).
         keep_going (bool): after a failed cell, run the cells that do not need it, then raise.
         progress (bool): a tqdm bar over the cells (and the commands' bars with ``jobs=1``).
@@ -307,37 +381,20 @@ def run_experiment(config, *, root: str | Path | None = None, jobs: int = 1, unt
     ran, failed, skipped = [], {}, []
     with _Lock(root):
         done = {c.id for c in cells if cell_state(c, root) == "done"}
+        todo = [c for c in cells if c.id not in done]
         bar = tqdm(total=len(cells), initial=len(done), desc=f"experiment {config.name}", unit="cell",
                    disable=not progress)
         try:
-            for stage in STAGES[: STAGES.index(until) + 1]:
-                todo = []
-                for cell in (c for c in cells if c.stage == stage and c.id not in done):
-                    if all(need in done for need in cell.needs):
-                        todo.append(cell)
-                    else:
-                        skipped.append(cell.id)
-                        bar.update(1)
-                if not todo:
-                    continue
-                if not isolate and (jobs == 1 or len(todo) == 1):
-                    outcomes = ((cell, lambda cell=cell: run_cell(cell, root, progress=progress)) for cell in todo)
-                    for cell, call in outcomes:
-                        bar.set_postfix_str(cell.id)
-                        try:
-                            call()
-                        except Exception as error:
-                            failed[cell.id] = f"{type(error).__name__}: {error}"
-                            _log.error("cell %s failed: %s", cell.id, failed[cell.id])
-                            if not keep_going:
-                                raise
-                        else:
-                            done.add(cell.id)
-                            ran.append(cell.id)
-                        bar.update(1)
-                    continue
+            if todo and not isolate and jobs == 1:
+                def submit(cell):
+                    bar.set_postfix_str(cell.id)
+                    return _finished_future(lambda: run_cell(cell, root, progress=progress))
+
+                ran, failed, skipped = run_when_ready(todo, done, submit, jobs=1, keep_going=keep_going,
+                                                      on_finish=lambda cell: bar.update(1), raise_first=True)
+            elif todo:
                 import multiprocessing
-                from concurrent.futures import ProcessPoolExecutor, as_completed
+                from concurrent.futures import ProcessPoolExecutor
 
                 # forkserver: never fork a process that may hold an EGL context (ENVIRONMENT.md)
                 with ProcessPoolExecutor(max_workers=min(jobs, len(todo)),
@@ -345,20 +402,10 @@ def run_experiment(config, *, root: str | Path | None = None, jobs: int = 1, unt
                                          initializer=_watch_parent,
                                          initargs=(os.getpid(), logging.getLogger().getEffectiveLevel()),
                                          max_tasks_per_child=1 if isolate else None) as pool:
-                    futures = {pool.submit(_worker, cell, str(root), threads): cell for cell in todo}
-                    for future in as_completed(futures):
-                        cell = futures[future]
-                        try:
-                            future.result()
-                        except Exception as error:
-                            failed[cell.id] = f"{type(error).__name__}: {error}"
-                            _log.error("cell %s failed: %s", cell.id, failed[cell.id])
-                        else:
-                            done.add(cell.id)
-                            ran.append(cell.id)
-                        bar.update(1)
-                if failed and not keep_going:
-                    break
+                    ran, failed, skipped = run_when_ready(
+                        todo, done, lambda cell: pool.submit(_worker, cell, str(root), threads), jobs=jobs,
+                        keep_going=keep_going, on_finish=lambda cell: bar.update(1))
+            bar.update(len(skipped))
         finally:
             bar.close()
     if failed:

@@ -160,3 +160,75 @@ def test_the_cli(tiny_config, tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(["experiment", "launch", "--config", str(path)])
     assert "invalid choice: 'launch'" in capsys.readouterr().err
+
+
+class _Cell:
+    def __init__(self, id, needs=()):
+        self.id, self.needs = id, tuple(needs)
+
+
+def _grid():
+    return [_Cell("collect"), *(_Cell(f"train{i}", ["collect"]) for i in range(3)),
+            *(_Cell(f"eval{i}", [f"train{i}"]) for i in range(3))]
+
+
+def test_cells_start_as_soon_as_the_cells_they_need_are_done():
+    """jobs=2: eval0 starts once train0 is done, while train1 (the slowest) still runs; a stage-by-stage
+    runner would have kept one process idle until train1 finished."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from talker_rl.experiments import run_when_ready
+
+    unit = 0.3
+    durations = {"collect": 1, "train0": 2, "train1": 6, "train2": 2, "eval0": 1, "eval1": 1, "eval2": 1}
+    log, lock = [], threading.Lock()
+
+    def work(cell):
+        with lock:
+            log.append(("start", cell.id, time.monotonic()))
+        time.sleep(durations[cell.id] * unit)
+        with lock:
+            log.append(("end", cell.id, time.monotonic()))
+
+    cells, done = _grid(), set()
+    with ThreadPoolExecutor(4) as pool:  # more threads than jobs: the scheduler alone bounds the concurrency
+        ran, failed, skipped = run_when_ready(cells, done, lambda cell: pool.submit(work, cell), jobs=2)
+    assert sorted(ran) == sorted(durations) and done == set(durations) and not failed and not skipped
+    at = {(kind, cell): t for kind, cell, t in log}
+    running = 0
+    for kind, _, _ in sorted(log, key=lambda e: (e[2], e[0] == "start")):
+        running += 1 if kind == "start" else -1
+        assert running <= 2
+    for cell in cells:
+        for need in cell.needs:
+            assert at[("end", need)] <= at[("start", cell.id)]
+    # plan order among the startable: train2 before eval0, then eval0 before train1 ends
+    assert at[("start", "train2")] <= at[("start", "eval0")] < at[("end", "train1")]
+
+
+def test_a_failed_cell_skips_the_cells_that_need_it():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from talker_rl.experiments import run_when_ready
+
+    def work(cell):
+        if cell.id == "train1":
+            raise RuntimeError("diverged")
+
+    with ThreadPoolExecutor(1) as pool:
+        ran, failed, skipped = run_when_ready(_grid(), set(), lambda cell: pool.submit(work, cell), jobs=1,
+                                              keep_going=True)
+    assert failed == {"train1": "RuntimeError: diverged"} and skipped == ["eval1"]
+    assert ran == ["collect", "train0", "train2", "eval0", "eval2"]
+    with ThreadPoolExecutor(1) as pool:  # without keep_going: nothing starts after the failure
+        ran, failed, skipped = run_when_ready(_grid(), set(), lambda cell: pool.submit(work, cell), jobs=1)
+    assert ran == ["collect", "train0"] and list(failed) == ["train1"]
+    assert skipped == ["train2", "eval0", "eval1", "eval2"]
+    with pytest.raises(RuntimeError, match="diverged"):  # the in-process path re-raises the cell's own error
+        from talker_rl.experiments._runner import _finished_future
+
+        def run_now(cell):
+            return _finished_future(lambda: work(cell))
+
+        run_when_ready(_grid(), set(), run_now, jobs=1, raise_first=True)
