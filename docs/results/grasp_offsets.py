@@ -6,7 +6,10 @@ does (greedy, the policy's own caption mode; BC: empty captions), records every 
 (:class:`~talker_rl.evaluation.StepRecorder`) and prints per episode: success, policy steps, the step of
 the first close command, the grip site minus the cube centre at that step (mm, world x / y / z; x points
 away from the ``agentview`` camera), the hand's y travel before it (mm) and the cube's initial y offset,
-then the mean |x| and |y| offsets of the successful and the failed episodes (docs/recipe.md, round 7).
+then the mean |x| and |y| offsets of the successful and the failed episodes and, per axis, the least-squares
+slope and correlation of the hand's travel up to the first close against the travel the cube asked for
+(cube - hand at the reset): slope 1 is a hand that goes where the cube is, slope 0 one that moves the same
+distance whatever the cube's place (docs/recipe.md, round 7).
 """
 from __future__ import annotations
 
@@ -59,6 +62,7 @@ def main() -> None:
     print(f"{'seed':>6} {'success':>7} {'steps':>5} {'close':>5} {'dx':>5} {'dy':>5} {'dz':>5} {'y travel':>8} "
           f"{'y0':>5}   (mm; dx, dy, dz: grip site - cube at the first close)")
     groups: dict[bool, list] = {True: [], False: []}
+    needed, travelled = [], []
     for row, trace in zip(rows, traces):
         offset = (trace["eef"] - trace["cube"]) * 1000
         closes = np.flatnonzero(trace["grip"] > 0)
@@ -66,12 +70,22 @@ def main() -> None:
         y_travel = (trace["eef"][first, 1] - trace["eef"][0, 1]) * 1000
         dx, dy, dz = offset[first]
         groups[bool(row["success"])].append((abs(dx), abs(dy)))
+        needed.append((trace["cube"][0, :2] - trace["eef"][0, :2]) * 1000)
+        travelled.append((trace["eef"][first, :2] - trace["eef"][0, :2]) * 1000)
         print(f"{row['seed']:>6} {str(bool(row['success'])):>7} {row['steps']:>5} "
               f"{first if closes.size else '-':>5} {dx:>5.0f} {dy:>5.0f} {dz:>5.0f} {y_travel:>8.0f} {offset[0, 1]:>5.0f}")
     for success, values in groups.items():
         if values:
             mean = np.mean(values, axis=0)
             print(f"{'success' if success else 'failed'} ({len(values)}): mean |dx| {mean[0]:.0f} mm, mean |dy| {mean[1]:.0f} mm")
+    needed, travelled = np.array(needed), np.array(travelled)
+    if len(needed) > 1:
+        for axis, name in enumerate("xy"):
+            slope = np.polyfit(needed[:, axis], travelled[:, axis], 1)[0]
+            corr = np.corrcoef(needed[:, axis], travelled[:, axis])[0, 1]
+            print(f"{name} travel to the first close vs the cube's offset at the reset: slope {slope:.2f}, "
+                  f"correlation {corr:.2f} (needed {needed[:, axis].mean():.0f} +- {needed[:, axis].std():.0f} mm, "
+                  f"travelled {travelled[:, axis].mean():.0f} +- {travelled[:, axis].std():.0f} mm)")
 
 
 if __name__ == "__main__":

@@ -103,16 +103,20 @@ def test_temporal_ensemble_matches_evaluate(checkpoint):
 def test_ray_two_workers_same_episodes(checkpoint, local):
     if importlib.util.find_spec("ray") is None:
         pytest.skip("Ray is not installed (pip install talker_rl[distributed])")
+    import ray
+
+    try:
+        # started here with the collector's own settings (it then reuses this Ray: ignore_reinit_error), so that
+        # only a Ray that cannot start skips (a raylet timing out on a loaded machine raises a plain Exception)
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    except Exception as error:  # noqa: BLE001 - only a Ray that cannot start is a reason to skip
+        if ray.is_initialized():
+            ray.shutdown()
+        pytest.skip(f"Ray cannot start on this machine: {type(error).__name__}: {error}")
     try:
         ray_results = evaluate_on_collector(checkpoint, backend="ray", workers=2, keep_rollouts=True,
                                             frames_per_worker=2, **EVAL)
-    except Exception as error:  # noqa: BLE001 - only a Ray that cannot start is a reason to skip
-        if "ray" in type(error).__module__ and "init" in str(error).lower():
-            pytest.skip(f"Ray cannot start on this machine: {error}")
-        raise
     finally:
-        import ray
-
         if ray.is_initialized():
             ray.shutdown()
     assert _outcomes(ray_results) == _outcomes(local)
