@@ -73,11 +73,13 @@ def main() -> None:
         needed.append((trace["cube"][0, :2] - trace["eef"][0, :2]) * 1000)
         travelled.append((trace["eef"][first, :2] - trace["eef"][0, :2]) * 1000)
         print(f"{row['seed']:>6} {str(bool(row['success'])):>7} {row['steps']:>5} "
-              f"{first if closes.size else '-':>5} {dx:>5.0f} {dy:>5.0f} {dz:>5.0f} {y_travel:>8.0f} {offset[0, 1]:>5.0f}")
+              f"{first if closes.size else '-':>5} {dx:>5.0f} {dy:>5.0f} {dz:>5.0f} {y_travel:>8.0f} "
+              f"{offset[0, 1]:>5.0f}")
     for success, values in groups.items():
         if values:
             mean = np.mean(values, axis=0)
-            print(f"{'success' if success else 'failed'} ({len(values)}): mean |dx| {mean[0]:.0f} mm, mean |dy| {mean[1]:.0f} mm")
+            print(f"{'success' if success else 'failed'} ({len(values)}): "
+                  f"mean |dx| {mean[0]:.0f} mm, mean |dy| {mean[1]:.0f} mm")
     needed, travelled = np.array(needed), np.array(travelled)
     if len(needed) > 1:
         for axis, name in enumerate("xy"):

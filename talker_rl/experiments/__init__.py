@@ -43,6 +43,7 @@ from talker_rl.experiments._runner import (
 __all__ = [
     "ExperimentConfig", "MethodSpec", "METHODS", "LAYOUTS", "EVAL_OVERRIDABLE", "MISSING_EVAL_OPTIONS",
     "load_experiment", "Cell", "plan_cells", "cell_command", "estimate_cost", "DEFAULT_COSTS", "STAGES",
-    "run_experiment", "run_when_ready", "run_cell", "read_done", "cell_state", "experiment_status", "DONE_FILE", "CELL_FILE",
+    "run_experiment", "run_when_ready", "run_cell", "read_done", "cell_state", "experiment_status", "DONE_FILE",
+    "CELL_FILE",
     "aggregate", "collect_groups", "compare_experiments", "format_rate", "paired_comparisons", "POOLING",
 ]

@@ -18,8 +18,8 @@ which train-sft resumes from its latest intact checkpoint (its documented resume
 the same weights as an uninterrupted run, also after a ``SIGKILL``). A cell runs once
 the cells it needs are done (collect before annotate before train before eval); ``jobs > 1``
 runs that many cells at a time in worker processes (forkserver), an eval cell starting as
-soon as its own train cell is done, while other train cells still run. Another runner on the same root is refused
-(``<root>/.runner.lock``). Every start, finish, failure and clean-up is appended to
+soon as its own train cell is done, while other train cells still run. Another runner on the
+same root is refused (``<root>/.runner.lock``). Every start, finish, failure and clean-up is appended to
 ``<root>/events.jsonl``.
 """
 from __future__ import annotations
@@ -344,7 +344,7 @@ def run_when_ready(cells, done: set, submit, *, jobs: int, keep_going: bool = Fa
 
 def run_experiment(config, *, root: str | Path | None = None, jobs: int = 1, until: str = "eval",
                    keep_going: bool = False, progress: bool = True, threads: int = 1, isolate: bool = False) -> dict:
-    """Run every unfinished cell of an experiment, each once the cells it needs are done; finished cells are not touched.
+    """Run every unfinished cell of an experiment, each once the cells it needs are done; finished cells stay.
 
     Args:
         config (ExperimentConfig): the grid.
