@@ -1,0 +1,43 @@
+"""The counterfactual-evidence probe of a trained In-Context policy, as the quickstart's report computes it.
+
+Run: ``python docs/results/probe_policy.py POLICY DEMOS``: POLICY a ``talker-rl train-sft`` run (or its policy dir)
+trained on captions, DEMOS the annotated demos it was trained on (a data-engine cell's ``out``). At step 0 of every
+demo the target object is moved in the evidence to where the next demo had it, the caption re-rendered with the
+policy's own annotation settings, and the first action chunk compared (:func:`talker_rl.evaluation.counterfactual_probe`):
+prints ``pairs``, ``follow`` (least-squares slope of the policy's translation change on the expert's; 1 = moves as
+the expert would, 0 = ignores the caption), ``toward`` (fraction of pairs moved toward the described place),
+``response`` and ``expert_shift`` (mean translation change, action units) as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("policy")
+    parser.add_argument("demos")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+
+    import torch
+
+    from talker_rl.data import EvidenceConfig, make_sft_buffer
+    from talker_rl.evaluation import counterfactual_probe, episode_steps, load_policy
+
+    torch.set_num_threads(args.threads)
+    loaded = load_policy(args.policy)
+    if not loaded.get("evidence"):
+        raise ValueError(f"{args.policy!r} was trained without captions (BC): it reads no evidence to probe.")
+    record = loaded["evidence"]
+    annotation = EvidenceConfig.from_dict(record.to_dict() if hasattr(record, "to_dict") else dict(record))
+    policy = loaded["policy"]
+    data = make_sft_buffer(args.demos, chunk_size=policy.chunk_size, action_tokenizer=policy.action_tokenizer,
+                           batch_size=1, captions="demos")
+    result = counterfactual_probe(policy, episode_steps(data), annotation)
+    print(json.dumps({key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()}))
+
+
+if __name__ == "__main__":
+    main()
