@@ -4,8 +4,9 @@ Run: ``python docs/results/grasp_offsets.py POLICY [--seed 10000] [--episodes 10
 [--replan-every 4]``: plays the seeded held-out robosuite Lift episodes ``seed + i`` as ``talker-rl eval``
 does (greedy, the policy's own caption mode; BC: empty captions), records every executed step
 (:class:`~talker_rl.evaluation.StepRecorder`) and prints per episode: success, policy steps, the step of
-the first close command, the grip site minus the cube centre at that step (mm, world x / y / z; x points
-away from the ``agentview`` camera), the hand's y travel before it (mm) and the cube's initial y offset,
+the first close command ("-" when the policy never closes: the offsets are then those of the last step), the
+grip site minus the cube centre at that step (mm, world x / y / z; x points toward the ``agentview`` camera, which
+sits at x = 0.5 m), the hand's y travel before it (mm) and the cube's initial y offset,
 then the mean |x| and |y| offsets of the successful and the failed episodes and, per axis, the least-squares
 slope and correlation of the hand's travel up to the first close against the travel the cube asked for
 (cube - hand at the reset): slope 1 is a hand that goes where the cube is, slope 0 one that moves the same
