@@ -3,9 +3,14 @@
 For each env, the same seeded action sequence is run on the bare env and on
 ``TransformedEnv(env, make_evidence_pipeline(backend="oracle"))`` at the
 default gate (initial frame, gripper change, every 10 steps), side by side in
-one process: two env instances with the same seed and actions are stepped in
-alternating blocks of ``--block`` steps and the median block is reported, so
-that load drift on a shared machine hits both alike. Actions move the end effector randomly and toggle the gripper
+one process: env instances with the same seed and actions are stepped in
+alternating blocks of ``--block`` steps (raw, wrapped, and a second raw
+instance as the control), so that load drift on a shared machine hits them
+alike, and each one's mean step time over all blocks is reported. The mean,
+not the median block: two identical raw instances stepped this way differ by
+5-14 % in their median block (the process's periodic costs, such as garbage
+collection, land in one instance's blocks more than in the other's) and by
+about 1-3 % in their means; the control row prints that floor. Actions move the end effector randomly and toggle the gripper
 every ``--gripper-every`` steps (a pick-and-place-like schedule: a scripted
 expert changes its gripper a few times per episode, not every step).
 
@@ -20,7 +25,6 @@ Run: ``python benchmarks/evidence_overhead.py [--envs point lift] [--steps 200] 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from collections import defaultdict
 
@@ -151,23 +155,25 @@ def main() -> None:
 
     rows = []
     for name in args.envs:
-        # two instances with the same seed and actions, stepped in alternating blocks
-        # (ABAB...): the machine's load drifts, and each block pair sees the same load
+        # instances with the same seed and actions, stepped in alternating blocks
+        # (ABCABC...): the machine's load drifts, and each round of blocks sees the same load
         raw_env = make_env(name, args.image_size)
         pipeline = make_evidence_pipeline(backend="oracle", period=args.period)
         wrapped_env = TransformedEnv(make_env(name, args.image_size), pipeline)
+        control_env = make_env(name, args.image_size)
         sequence = actions(raw_env, args.steps, args.gripper_every, args.seed)
-        raw, wrapped = _Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True)
-        raw.block(sequence[:3])  # warm-up (renderer, caches)
-        wrapped.block(sequence[:3])
-        raw, wrapped = _Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True)
-        raw_blocks, wrapped_blocks = [], []
+        steppers = [_Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True), _Stepper(control_env, wrapped=False)]
+        for stepper in steppers:
+            stepper.block(sequence[:3])  # warm-up (renderer, caches)
+        raw, wrapped, control = steppers = [
+            _Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True), _Stepper(control_env, wrapped=False)
+        ]
+        elapsed = [0.0, 0.0, 0.0]
         for start in range(0, len(sequence), args.block):
             chunk = sequence[start : start + args.block]
-            raw_blocks.append(raw.block(chunk) / len(chunk))
-            wrapped_blocks.append(wrapped.block(chunk) / len(chunk))
-        raw_step = statistics.median(raw_blocks)
-        wrapped_step = statistics.median(wrapped_blocks)
+            for i, stepper in enumerate(steppers):
+                elapsed[i] += stepper.block(chunk)
+        raw_step, wrapped_step, control_step = (total / len(sequence) for total in elapsed)
         step_times, keyframes, last = wrapped.step_times, wrapped.keyframes, wrapped.td
         # per-transform times in a second, instrumented pass (the timers cost time themselves,
         # so they stay out of the overhead figures above)
@@ -185,6 +191,7 @@ def main() -> None:
                 "raw_sps": 1.0 / raw_step,
                 "wrapped_sps": 1.0 / wrapped_step,
                 "overhead": (wrapped_step - raw_step) / raw_step * 100,
+                "control": (control_step - raw_step) / raw_step * 100,
                 "kf_frac": n_kf / len(sequence),
                 "kf_ms": 1e3 * sum(kf_times) / max(1, len(kf_times)),
                 "other_ms": 1e3 * sum(other) / max(1, len(other)),
@@ -202,16 +209,17 @@ def main() -> None:
         )
         wrapped_env.close()
         raw_env.close()
+        control_env.close()
 
     print(f"\nEvidence pipeline overhead ({args.steps} steps, {args.image_size} px, oracle tools, "
           f"gate period {args.period}, gripper toggled every {args.gripper_every} steps; "
-          f"median of {args.block}-step blocks)\n")
-    header = f"{'env':<7}{'raw steps/s':>12}{'wrapped':>10}{'overhead':>10}{'keyframes':>11}{'raw ms':>9}{'kf ms':>9}{'other ms':>10}"
+          f"mean over alternating {args.block}-step blocks; control: a second raw instance)\n")
+    header = f"{'env':<7}{'raw steps/s':>12}{'wrapped':>10}{'overhead':>10}{'control':>9}{'keyframes':>11}{'raw ms':>9}{'kf ms':>9}{'other ms':>10}"
     print(header)
     print("-" * len(header))
     for r in rows:
         print(
-            f"{r['env']:<7}{r['raw_sps']:>12.1f}{r['wrapped_sps']:>10.1f}{r['overhead']:>9.1f}%"
+            f"{r['env']:<7}{r['raw_sps']:>12.1f}{r['wrapped_sps']:>10.1f}{r['overhead']:>9.1f}%{r['control']:>8.1f}%"
             f"{100 * r['kf_frac']:>10.1f}%{r['raw_ms']:>9.2f}{r['kf_ms']:>9.2f}{r['other_ms']:>10.2f}"
         )
     for r in rows:
