@@ -17,7 +17,9 @@ the same command left there:
    ``--gen-cot`` also *Gen-CoT* (scheme ``generate``) -> ``<out>/gen-cot``.
 4. **eval**: each policy on ``--eval-episodes`` seeded episodes in the same
    harness (:func:`talker_rl.evaluation.evaluate`), one overlay video
-   of the In-Context policy.
+   of the In-Context policy; both evaluations at the same time in two
+   processes of one thread each (``--parallel-eval``, 2+ cores), the same
+   episodes as one after the other.
 5. **probe**: the counterfactual-evidence probe of the In-Context policy at
    step 0 of every annotated demo (:func:`talker_rl.evaluation.counterfactual_probe`)
    -> ``<out>/probe.json``.
@@ -91,6 +93,8 @@ class QuickstartConfig:
     """value-aware embeddings of the caption's numbers (train-sft --number-embedding), both policies"""
     parallel_train: bool = True
     """train the policies at the same time, one process and one thread each (2+ cores)"""
+    parallel_eval: bool = True
+    """evaluate the policies at the same time, one process and one thread each (2+ cores; the same episodes)"""
     hidden_size: int = 64
     """width of the policy's language model (train-sft --hidden-size)"""
     num_layers: int = 2
@@ -240,6 +244,32 @@ def _train_all(jobs: dict, *, parallel: bool, progress: bool) -> dict[str, dict]
         return {label: future.result() for label, future in futures.items()}
 
 
+def _eval_job(checkpoint: str, options: dict, threads: int) -> dict:
+    import torch
+
+    from talker_rl.evaluation import evaluate
+
+    if threads:
+        torch.set_num_threads(threads)
+    return evaluate(checkpoint, **options)
+
+
+def _eval_all(jobs: dict, *, parallel: bool, threads: int) -> dict[str, dict]:
+    """Evaluate ``{label: (checkpoint, evaluate options)}``, at the same time in one process each (one thread
+    each) when asked and possible: ``{label: evaluate's result}``. The episodes are the same either way."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = min(len(jobs), os.cpu_count() or 1)
+    if not parallel or workers < 2:
+        return {label: _eval_job(*job, threads) for label, job in jobs.items()}
+    # forkserver: no fork of a process that may hold an EGL context (ENVIRONMENT.md)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
+        futures = {label: pool.submit(_eval_job, *job, 1) for label, job in jobs.items()}
+        return {label: future.result() for label, future in futures.items()}
+
+
 def _gif_of(video: Path) -> Path:
     """A GIF beside an MP4 (half the frames), so that the report shows the rollout in any Markdown viewer."""
     from talker_rl.viz import read_video, video_info, write_video
@@ -270,7 +300,6 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     import torch
 
     from talker_rl.data import EvidenceConfig, annotate_demos
-    from talker_rl.evaluation import evaluate
     from talker_rl.scripts.collect import CollectConfig, collect
     from talker_rl.scripts.train_sft import TrainSFTConfig
 
@@ -323,19 +352,23 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     tick = time.perf_counter()
     trained = _train_all(jobs, parallel=config.parallel_train, progress=progress)
     seconds["train"] = time.perf_counter() - tick
-    results: dict[str, dict] = {}
+    evals = {
+        label: (trained[label]["policy"], {
+            "env": config.env, "episodes": config.eval_episodes, "seed": config.eval_seed,
+            "max_steps": config.max_steps, "replan_every": config.replan_every,
+            "videos": 1 if label == "In-Context" else 0, "out": out / f"eval-{name}", "progress": progress,
+        })
+        for label, (_, _, name, _) in runs.items()
+    }
+    tick = time.perf_counter()
+    results = _eval_all(evals, parallel=config.parallel_eval, threads=config.threads)
+    for label, result in results.items():
+        seconds[f"eval {label}"] = result["seconds"]  # each evaluation's own time (side by side when parallel)
+    seconds["eval (wall)"] = time.perf_counter() - tick
     video = None
-    for label, (_, _, name, _) in runs.items():
-        tick = time.perf_counter()
-        results[label] = evaluate(
-            trained[label]["policy"], env=config.env, episodes=config.eval_episodes, seed=config.eval_seed,
-            max_steps=config.max_steps, replan_every=config.replan_every,
-            videos=1 if label == "In-Context" else 0, out=out / f"eval-{name}", progress=progress,
-        )
-        seconds[f"eval {label}"] = time.perf_counter() - tick
-        if label == "In-Context" and results[label]["videos"]:
-            video = str(Path(results[label]["videos"][0]).relative_to(out))
-            _gif_of(out / video)
+    if results["In-Context"]["videos"]:
+        video = str(Path(results["In-Context"]["videos"][0]).relative_to(out))
+        _gif_of(out / video)
     tick = time.perf_counter()
     probe = _probe(trained["In-Context"]["policy"], out / "demos-annotated", annotation)
     (out / "probe.json").write_text(json.dumps(probe, indent=1))

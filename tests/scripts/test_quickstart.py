@@ -13,7 +13,7 @@ from talker_rl.scripts.quickstart import QuickstartConfig, run
 def test_tiny_quickstart_writes_the_report(tmp_path):
     config = QuickstartConfig(env="testing:point", out=str(tmp_path / "qs"), demos=3, image_size=32, steps=10,
                               batch_size=8, chunk_size=4, eval_episodes=2, max_steps=8, tiny=True, threads=1,
-                              parallel_train=False)
+                              parallel_train=False, parallel_eval=False)
     summary = run(config, progress=False)
     report = (tmp_path / "qs" / "report.md").read_text()
     rows = [line for line in report.splitlines() if line.startswith("| BC |") or line.startswith("| In-Context |")]
@@ -93,3 +93,33 @@ def test_parallel_training_equals_sequential_training(tmp_path):
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     weights = [load_file(f"{sequential[s]['policy']}/model.safetensors") for s in (0, 1)]
     assert not all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # two different runs
+
+
+def test_parallel_evaluation_plays_the_same_episodes_as_sequential(tmp_path):
+    from talker_rl.scripts.collect import CollectConfig, collect
+    from talker_rl.scripts.quickstart import _eval_all, _train_all
+    from talker_rl.scripts.train_sft import TrainSFTConfig
+
+    demos = tmp_path / "demos"
+    collect(CollectConfig(env="testing:point", episodes=2, out=str(demos), image_size=16, logger="none", videos=0),
+            progress=False)
+    trained = _train_all({seed: TrainSFTConfig(demos=str(demos), evidence="none", out=str(tmp_path / f"s{seed}"),
+                                               steps=3, batch_size=4, chunk_size=2, seed=seed, logger="none",
+                                               hidden_size=32, num_layers=1, num_heads=2, image_patch_size=4,
+                                               image_grid_size=2, threads=1)
+                          for seed in (0, 1)}, parallel=False, progress=False)
+
+    def jobs(root):
+        return {seed: (trained[seed]["policy"], {"env": "testing:point", "episodes": 3, "seed": 100, "max_steps": 6,
+                                                 "out": root / f"e{seed}", "progress": False})
+                for seed in (0, 1)}
+
+    sequential = _eval_all(jobs(tmp_path / "seq"), parallel=False, threads=1)
+    parallel = _eval_all(jobs(tmp_path / "par"), parallel=True, threads=1)
+    for seed in (0, 1):
+        assert sequential[seed]["checkpoint"] == parallel[seed]["checkpoint"] == str(trained[seed]["policy"])
+        keys = ("seed", "success", "steps")
+        a = [{k: e[k] for k in keys} for e in sequential[seed]["episodes"]]
+        b = [{k: e[k] for k in keys} for e in parallel[seed]["episodes"]]
+        assert a == b and [e["seed"] for e in a] == [100, 101, 102]
+        assert (tmp_path / "par" / f"e{seed}" / "results.json").is_file()
