@@ -7,10 +7,10 @@ one process: env instances with the same seed and actions are stepped in
 alternating blocks of ``--block`` steps (raw, wrapped, and a second raw
 instance as the control), so that load drift on a shared machine hits them
 alike, and each one's mean step time over all blocks is reported. The mean,
-not the median block: two identical raw instances stepped this way differ by
-5-14 % in their median block (the process's periodic costs, such as garbage
-collection, land in one instance's blocks more than in the other's) and by
-about 1-3 % in their means; the control row prints that floor. Actions move the end effector randomly and toggle the gripper
+not the median block: two identical raw instances stepped this way differed
+by 5-14 % in their median block (the slow blocks are not spread evenly over
+the instances) and by about 1 % in their means; the control row prints that
+floor. Actions move the end effector randomly and toggle the gripper
 every ``--gripper-every`` steps (a pick-and-place-like schedule: a scripted
 expert changes its gripper a few times per episode, not every step).
 
@@ -162,12 +162,11 @@ def main() -> None:
         wrapped_env = TransformedEnv(make_env(name, args.image_size), pipeline)
         control_env = make_env(name, args.image_size)
         sequence = actions(raw_env, args.steps, args.gripper_every, args.seed)
-        steppers = [_Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True), _Stepper(control_env, wrapped=False)]
-        for stepper in steppers:
-            stepper.block(sequence[:3])  # warm-up (renderer, caches)
-        raw, wrapped, control = steppers = [
-            _Stepper(raw_env, wrapped=False), _Stepper(wrapped_env, wrapped=True), _Stepper(control_env, wrapped=False)
-        ]
+        envs = ((raw_env, False), (wrapped_env, True), (control_env, False))
+        for env, is_wrapped in envs:
+            _Stepper(env, wrapped=is_wrapped).block(sequence[:3])  # warm-up (renderer, caches)
+        steppers = [_Stepper(env, wrapped=is_wrapped) for env, is_wrapped in envs]
+        wrapped = steppers[1]
         elapsed = [0.0, 0.0, 0.0]
         for start in range(0, len(sequence), args.block):
             chunk = sequence[start : start + args.block]
