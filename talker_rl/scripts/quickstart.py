@@ -33,11 +33,12 @@ policy trained for 2000 steps of batch 32 with the recipe of docs/recipe.md
 (Gaussian action targets, local-mean readout, normalised state, value-aware
 number embeddings), both policies trained at the same time in two processes,
 10 evaluation episodes of at most 120 steps per policy, replanning every 4
-steps) took 39 minutes on 2 CPU cores shared with other work (collect 5 min,
-annotate 1, train 28, evaluation 2.5 per policy); on an idle machine training
-is several times faster. Measured on that run: BC 3/10 and In-Context 3/10
-successes, counterfactual-probe follow 0.09: the run shows the pipeline
-working end to end and a first policy that succeeds, not the paper's numbers.
+steps, both evaluations at the same time) took 21 minutes on 2 otherwise idle
+CPU cores (collect 2.5 min, annotate 0.3, train 15.7, evaluation 2); on cores
+shared with other work it takes about twice that. Measured on that run: BC
+4/10 and In-Context 3/10 successes, counterfactual-probe follow 0.07: the run
+shows the pipeline working end to end and policies that succeed, not the
+paper's numbers (docs/results/quickstart_report.md).
 ``--tiny`` shrinks the model and the steps for tests and smoke runs.
 """
 from __future__ import annotations
