@@ -322,3 +322,25 @@ def test_naive_template_always_passes_its_own_filter(t):
     assert len(pool) == 1
     assert_faithful(t, pool[0])
     assert pool[0].startswith("<spatial>") and pool[0].endswith("</spatial>")
+
+
+def test_a_distractor_without_an_unambiguous_mention_is_left_unnamed():
+    # found by hypothesis: with a "white mug" beside it, every mention of the mug's look-alike
+    # ("the other mug", "the other one") also names the white mug's, so the table has none for it
+    from talker_rl.captions import EvidenceTuple, GripperEvidence, ObjectEvidence
+
+    t = EvidenceTuple(
+        grippers=(GripperEvidence(uv=(0.0, 0.0), depth=None, open=None),),
+        objects=(
+            ObjectEvidence(name="mug", uv=(0.0, 0.0), depth=None, source=1, score=0.0, description=None,
+                           distractors=((0.0, 0.0),)),
+            ObjectEvidence(name="white mug", uv=(0.0, 0.0), depth=None, source=1, score=0.0, description=None,
+                           distractors=((0.0, 0.0),)),
+        ),
+        image_size=(64, 64),
+    )
+    pool = ENGINE.pool(t)
+    assert pool and len(set(pool)) == len(pool)
+    for text in pool:
+        assert_faithful(t, text)
+        assert "other" not in text
