@@ -116,7 +116,8 @@ class _Scene:
             if k == 0 and o.distractors and o.uv is not None and table.forms.get(did):
                 self.distractor = _Entity(did, o.distractors[0], None, numeric, table.forms[did])
         self.target = self.objects[0] if self.objects else None
-        located = [o for o in self.objects[1:] if o.uv is not None]
+        # an object every mention of which also names another (two objects of one name) cannot be named
+        located = [o for o in self.objects[1:] if o.uv is not None and o.forms]
         self.landmark = located[0] if located else None
 
 
@@ -417,6 +418,8 @@ class CaptionEngine:
                     described.add(ent.eid)
         if verbosity >= 3:
             for k, ent in enumerate(s.objects[1:], start=1):
+                if not ent.forms:
+                    continue  # no unambiguous mention (see _Scene)
                 if ent.uv is None:
                     extra.append(self._unlocated(ent, s.descriptions[k], rng))
                 elif T is not None and T.uv is not None and rng.random() < 0.5 and ent is not s.landmark:

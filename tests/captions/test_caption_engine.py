@@ -344,3 +344,21 @@ def test_a_distractor_without_an_unambiguous_mention_is_left_unnamed():
     for text in pool:
         assert_faithful(t, text)
         assert "other" not in text
+
+
+def test_an_object_sharing_its_name_with_the_target_is_left_unnamed():
+    # every mention of the second "mug" also names the first; the target keeps "the target object"
+    from talker_rl.captions import EvidenceTuple, GripperEvidence, ObjectEvidence
+
+    t = EvidenceTuple(
+        grippers=(GripperEvidence(uv=(10.0, 10.0), depth=0.5, open=True),),
+        objects=tuple(
+            ObjectEvidence(name="mug", uv=uv, depth=depth, source=1, score=0.9, description=None, distractors=())
+            for uv, depth in (((20.0, 30.0), 0.6), ((50.0, 40.0), 0.4))
+        ),
+        image_size=(64, 64),
+    )
+    pool = ENGINE.pool(t)
+    assert pool and len(set(pool)) == len(pool)
+    for text in pool:
+        assert_faithful(t, text)
