@@ -110,9 +110,9 @@ class _Scene:
             numeric = t.numeric_allowed(o, vlm_confidence=engine.vlm_confidence)
             self.objects.append(_Entity(oid, o.uv, o.depth, numeric, table.forms[oid]))
             self.descriptions.append(o.description)
-            did = EntityTable.distractor_id(oid)
             # a look-alike only the parser could not tell from another object's (every mention of
             # it clashes, e.g. "the other mug" with a "white mug" in the scene) is not named at all
+            did = EntityTable.distractor_id(oid) if k == 0 else None
             if k == 0 and o.distractors and o.uv is not None and table.forms.get(did):
                 self.distractor = _Entity(did, o.distractors[0], None, numeric, table.forms[did])
         self.target = self.objects[0] if self.objects else None
