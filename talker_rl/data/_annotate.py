@@ -52,6 +52,12 @@ class EvidenceConfig:
     """realisations materialised per evidence tuple"""
     single_template: bool = False
     """render the naive fixed template instead (the ablation)"""
+    caption_modality: Literal["any", "absolute", "relative", "qualitative"] = "any"
+    """the renderer's reference modality: sampled among all three, or only absolute coordinates, offsets (e.g. from the gripper) or qualitative regions"""
+    caption_frame: Literal["any", "egocentric", "allocentric", "object"] = "any"
+    """the renderer's referential frame: sampled among all three, or only one (egocentric: positions from the gripper)"""
+    caption_max_verbosity: int = 4
+    """the renderer's longest caption level, 1 (the gripper-target relation only) .. 4 (every object and the grip state)"""
     backend: Literal["oracle", "hf"] = "oracle"
     """perception tools: simulator oracles or transformers models"""
     period: int = 10
@@ -107,6 +113,12 @@ class EvidenceConfig:
             )
         if self.pool_size < 1:
             raise ValueError(f"pool_size must be >= 1, got {self.pool_size}.")
+        if isinstance(self.caption_max_verbosity, bool) or not isinstance(self.caption_max_verbosity, int) \
+                or not 1 <= self.caption_max_verbosity <= 4:
+            raise ValueError(
+                f"caption_max_verbosity must be an integer in 1..4 (1: the gripper-target relation only), got "
+                f"{self.caption_max_verbosity!r}."
+            )
         if self.decision_every < 1:
             raise ValueError(f"decision_every must be >= 1 (the policy's chunk length), got {self.decision_every}.")
         if self.period < 0:
@@ -120,6 +132,8 @@ class EvidenceConfig:
             ("cascade", ("cascade", "detector", "vlm")),
             ("non_keyframe", ("empty", "carry")),
             ("invalid", ("raise", "abstain")),
+            ("caption_modality", ("any", "absolute", "relative", "qualitative")),
+            ("caption_frame", ("any", "egocentric", "allocentric", "object")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"Unknown {name} {getattr(self, name)!r}. Available: {list(allowed)}.")
@@ -203,7 +217,13 @@ def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None
         traj_key=traj_key,
     )
     engine = CaptionEngine(
-        seed=config.seed, pool_size=config.pool_size, single_template=config.single_template, invalid=config.invalid
+        seed=config.seed,
+        pool_size=config.pool_size,
+        single_template=config.single_template,
+        invalid=config.invalid,
+        modality_weights=None if config.caption_modality == "any" else {config.caption_modality: 1.0},
+        frame_weights=None if config.caption_frame == "any" else {config.caption_frame: 1.0},
+        max_verbosity=config.caption_max_verbosity,
     )
     pipeline.append(CaptionRenderer(engine, non_keyframe=config.non_keyframe, time_dim=time_dim, traj_key=traj_key))
     return pipeline

@@ -99,7 +99,7 @@ class EvalConfig:
     evidence: Literal["auto", "pipeline", "none"] = "auto"
     """auto: as recorded in the checkpoint; pipeline: force its evidence config; none: empty captions"""
     evidence_override: list[str] = field(default_factory=list)
-    """KEY=VALUE: change a test-time field of the policy's evidence record (detector_dropout, centroid_noise_px, noise_score_decay_px, cascade, detector_threshold, vlm_describe_prob, single_template, pool_size, invalid, schedule, period); VALUE is JSON, else a string"""
+    """KEY=VALUE: change a test-time field of the policy's evidence record (detector_dropout, centroid_noise_px, noise_score_decay_px, cascade, detector_threshold, vlm_describe_prob, single_template, caption_modality, caption_frame, caption_max_verbosity, pool_size, invalid, schedule, period); VALUE is JSON, else a string"""
     instructions: Literal["env", "heldout"] = "env"
     """env: the env's instructions; heldout: a seeded paraphrase of each from the stored held-out set (same objects, verbs never seen in training)"""
     image_size: int = 0

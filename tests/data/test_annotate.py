@@ -97,11 +97,50 @@ def test_schedule_and_centroid_noise_reach_the_pipeline(demos, tmp_path):
 
 def test_records_without_the_new_fields_load_with_their_defaults(tmp_path):
     old = {k: v for k, v in EvidenceConfig(period=4).to_dict().items()
-           if k not in ("schedule", "centroid_noise_px", "noise_score_decay_px")}
+           if k not in ("schedule", "centroid_noise_px", "noise_score_decay_px", "caption_modality", "caption_frame",
+                        "caption_max_verbosity")}
     (tmp_path / ANNOTATION_FILE).write_text(json.dumps(old))
     loaded = read_annotation(tmp_path)
     assert loaded == EvidenceConfig(period=4)
     assert (loaded.schedule, loaded.centroid_noise_px, loaded.noise_score_decay_px) == (None, 0.0, None)
+    assert (loaded.caption_modality, loaded.caption_frame, loaded.caption_max_verbosity) == ("any", "any", 4)
+
+
+def _lift_like_tuple():
+    from talker_rl.captions import EvidenceTuple, GripperEvidence, ObjectEvidence
+
+    # gripper at (40, 30), cube at (46, 52): the cube is 6 px right of and 22 px below the gripper
+    return EvidenceTuple.build(grippers=[GripperEvidence((40.0, 30.0), depth=0.6, open=True)],
+                               objects=[ObjectEvidence("cube", (46.0, 52.0), depth=0.75)], image_size=84)
+
+
+def test_caption_axes_restricted_to_offsets_from_the_gripper():
+    import re
+
+    engine = build_evidence(EvidenceConfig(caption_modality="relative", caption_frame="egocentric",
+                                           caption_max_verbosity=1))[-1].engine
+    pool = engine.pool(_lift_like_tuple())
+    assert len(pool) >= 8
+    for caption in pool:
+        numbers = {int(float(n)) for n in re.findall(r"\d+(?:\.\d+)?", caption)}
+        # every realisation states both offsets, never the absolute coordinates or a second object
+        assert {6, 22} <= numbers and not numbers & {40, 30, 46, 52}, caption
+    default = build_evidence(EvidenceConfig())[-1].engine.pool(_lift_like_tuple())
+    # the unrestricted renderer also states absolute coordinates and purely qualitative captions
+    assert any("40" in c for c in default)
+    assert any(not re.search(r"\d", c) for c in default)
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"caption_modality": "offset"}, r"Unknown caption_modality 'offset'. Available: \['any', 'absolute', "
+                                     r"'relative', 'qualitative'\]"),
+    ({"caption_frame": "gripper"}, r"Unknown caption_frame 'gripper'. Available: \['any', 'egocentric'"),
+    ({"caption_max_verbosity": 0}, r"caption_max_verbosity must be an integer in 1..4 .* got 0"),
+    ({"caption_max_verbosity": 2.5}, r"caption_max_verbosity must be an integer in 1..4 .* got 2.5"),
+])
+def test_bad_caption_axes(fields, message):
+    with pytest.raises(ValueError, match=message):
+        EvidenceConfig(**fields)
 
 
 @pytest.mark.parametrize("fields, message", [
