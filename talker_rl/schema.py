@@ -136,6 +136,8 @@ __all__ = [
     "TOOL_CALL_TARGET_KEY",
     # prompt codes shared by the prompt builder and the losses
     "TEXT_LOGITS_KEY",
+    "TEXT_LOGITS_POSITIONS_KEY",
+    "SELECTED_TEXT_LOGITS_KEY",
     "SEGMENT_PAD",
     "SEGMENT_INSTRUCTION",
     "SEGMENT_IMAGE",
@@ -317,6 +319,14 @@ GENERATED_CAPTION_KEY: NestedKey = "generated_caption"
 #: pass (``InContextVLA(..., logits_only=True)``) and read by
 #: :class:`~talker_rl.objectives.MaskedBCLoss`.
 TEXT_LOGITS_KEY: NestedKey = (PROMPT_KEY, "text_logits")
+#: The prompt positions whose next-token logits a loss needs, int64 ``[K]``
+#: (ascending; padding repeats position 0), written by
+#: :class:`~talker_rl.objectives.MaskedBCLoss` before its teacher-forced pass:
+#: a policy that reads it writes :data:`SELECTED_TEXT_LOGITS_KEY` instead of
+#: :data:`TEXT_LOGITS_KEY`, the LM head applied at ``K`` positions, not ``L``.
+TEXT_LOGITS_POSITIONS_KEY: NestedKey = (PROMPT_KEY, "text_logits_positions")
+#: Next-token logits at :data:`TEXT_LOGITS_POSITIONS_KEY`, float ``[K, vocab]``.
+SELECTED_TEXT_LOGITS_KEY: NestedKey = (PROMPT_KEY, "selected_text_logits")
 #: Segment codes of ``SEGMENT_IDS_KEY`` (shared by the prompt builder and the
 #: losses, which never import the policy package).
 SEGMENT_PAD: int = 0

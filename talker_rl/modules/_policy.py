@@ -26,7 +26,12 @@ carries prompts (``("prompt", "input_ids" | "attention_mask" |
 :class:`~talker_rl.modules.PromptTransform`) this is a teacher-forced pass
 over them, which also writes ``("prompt", "text_logits")`` ``[*B, L, vocab]``
 (position ``i`` predicts token ``i + 1``): the keys
-:class:`~talker_rl.objectives.MaskedBCLoss` reads. Without prompts the
+:class:`~talker_rl.objectives.MaskedBCLoss` reads. When the tensordict also
+carries ``("prompt", "text_logits_positions")`` ``[*B, K]`` (the loss writes
+the positions it supervises), the LM head runs at those ``K`` positions only
+and ``("prompt", "selected_text_logits")`` ``[*B, K, vocab]`` is written
+instead: the same logits, without the ``[*B, L, vocab]`` tensor that costs
+more than the backbone when ``L`` is long and few positions are supervised. Without prompts the
 policy builds its acting prompt from the instruction and the caption (the
 logits of :meth:`forward`, e.g. for GRPO's log-probs).
 
@@ -306,9 +311,15 @@ class InContextVLA(VLAWrapperBase):
         prompt_attention_mask: NestedKey = ATTENTION_MASK_KEY
         prompt_segment_ids: NestedKey = SEGMENT_IDS_KEY
         text_logits: NestedKey = TEXT_LOGITS_KEY
+        text_logits_positions: NestedKey = schema.TEXT_LOGITS_POSITIONS_KEY
+        selected_text_logits: NestedKey = schema.SELECTED_TEXT_LOGITS_KEY
         tool_call_logits: NestedKey = schema.TOOL_CALL_LOGITS_KEY
         tool_call: NestedKey = schema.TOOL_CALL_KEY
         tool_call_log_prob: NestedKey = schema.TOOL_CALL_LOG_PROB_KEY
+
+    #: the teacher-forced pass reads ``text_logits_positions`` (see the module docstring): losses may ask for
+    #: the text logits at the positions they supervise only
+    reads_text_logits_positions = True
 
     def __init__(
         self,
@@ -475,6 +486,7 @@ class InContextVLA(VLAWrapperBase):
         self._in_forward = False
         self._teacher_forced = False
         self._text_logits: torch.Tensor | None = None
+        self._selected_text_logits: torch.Tensor | None = None
         self._generated: list[str] | None = None
         self._tensor_keys.caption = caption_key
         # built last: with tool_calls=False the module (and its random init) is exactly the one without the option
@@ -788,7 +800,21 @@ class InContextVLA(VLAWrapperBase):
             segment_ids=segments.reshape(-1, length),
             _observations=(images, states),
         )
-        self._text_logits = self.text_logits(outputs.get("hidden")).reshape(*batch_shape, length, -1)
+        hidden = outputs.get("hidden")
+        positions = tensordict.get(keys.text_logits_positions, None)
+        if positions is None:
+            self._text_logits = self.text_logits(hidden).reshape(*batch_shape, length, -1)
+        else:
+            if tuple(positions.shape[:-1]) != tuple(batch_shape) or positions.dtype != torch.int64:
+                raise ValueError(
+                    f"{keys.text_logits_positions!r} must be int64 [*B, K] with *B = {list(batch_shape)}, got "
+                    f"{positions.dtype} {tuple(positions.shape)}."
+                )
+            index = positions.reshape(-1, positions.shape[-1], 1).to(hidden.device)
+            if index.numel() and not bool(((index >= 0) & (index < length)).all()):
+                raise ValueError(f"{keys.text_logits_positions!r} must lie in [0, {length}) (the prompt length).")
+            picked = hidden.gather(1, index.expand(-1, -1, hidden.shape[-1]))  # [N, K, D]
+            self._selected_text_logits = self.text_logits(picked).reshape(*batch_shape, positions.shape[-1], -1)
         if self.call_head is not None and self._want_call:
             self._call_logits = self.call_logits(outputs.get("hidden"), segments.reshape(-1, length).to(images.device))
             self._call_logits = self._call_logits.reshape(*batch_shape, 2)
@@ -949,6 +975,7 @@ class InContextVLA(VLAWrapperBase):
         """
         self._generated = None
         self._text_logits = None
+        self._selected_text_logits = None
         self._decode_logits = None
         self._call_logits = None
         self._want_call = True
@@ -976,6 +1003,10 @@ class InContextVLA(VLAWrapperBase):
             and out.get(chunk_key, None) is not None
         ):
             out.set(chunk_key, self.decode_local_mean(decode_logits.detach()))
+        if self._selected_text_logits is not None:
+            selected, self._selected_text_logits = self._selected_text_logits, None
+            out.set(self._tensor_keys.selected_text_logits, selected)
+            return out
         if self._text_logits is not None:
             text_logits, self._text_logits = self._text_logits, None
             out.set(self._tensor_keys.text_logits, text_logits)

@@ -5,7 +5,13 @@ conventions: the actor is made functional (``loss.actor_network_params``),
 every key it reads is an :class:`_AcceptedKeys` field (``set_keys``), it
 reduces with ``reduction`` and works on batches of any shape ``*B``. The
 forward has no data-dependent Python branch (shapes only), so it can be
-``vmap``-ed and compiled.
+``vmap``-ed and compiled, except for one opt-out shortcut: with an actor that
+declares ``reads_text_logits_positions`` (:class:`~talker_rl.modules.InContextVLA`)
+the loss writes the prompt positions it supervises at ``text_logits_positions``
+``[*B, K]`` (K: the most supervised positions of a row, read from the data) and
+reads the actor's ``selected_text_logits`` ``[*B, K, vocab]`` there instead of
+the ``[*B, L, vocab]`` text logits; ``select_text_positions=False`` turns it off
+(for ``vmap`` / ``torch.compile``). Both give the same terms.
 
 It is policy-agnostic: the actor is any ``TensorDictModule`` that writes
 
@@ -96,6 +102,18 @@ _REDUCTIONS = ("none", "mean", "sum")
 _NORMALIZATIONS = ("group_mean", "sum")
 
 
+def _supervised_positions(used: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The supervised positions of each row of ``used`` ``[*B, P]``, ascending: ``(positions, valid)`` ``[*B, K]``
+    with ``K`` the most of any row; a shorter row is padded with position 0, marked invalid."""
+    width = used.shape[-1]
+    count = int(used.sum(-1).max()) if used.numel() else 0
+    order = torch.arange(width, device=used.device).expand_as(used)
+    # unsupervised positions sort after every supervised one, each keeping its order
+    positions = torch.where(used, order, order + width).sort(-1).values[..., :count]
+    valid = positions < width
+    return torch.where(valid, positions, torch.zeros_like(positions)), valid
+
+
 class MaskedBCLoss(LossModule):
     """Cross-entropy on the supervised positions of the chosen scheme (see the module docstring).
 
@@ -116,6 +134,10 @@ class MaskedBCLoss(LossModule):
             action targets (0, the default: one-hot; see the module docstring).
         call_coef (float): weight of ``loss_call``, the call-token term (0,
             the default: not computed, nothing about calls is read).
+        select_text_positions (bool): ask an actor that declares
+            ``reads_text_logits_positions`` for the text logits at the
+            supervised positions only (the module docstring). Default True;
+            False for ``vmap`` / ``torch.compile``.
 
     Raises:
         ValueError: on an unknown scheme, reduction or normalization, a
@@ -167,6 +189,10 @@ class MaskedBCLoss(LossModule):
             action_logits: written by the actor, ``[*B, H, A, num_bins]``. Defaults to ``("vla_action", "logits")``.
             text_logits: written by the actor, ``[*B, L, vocab]`` (not read
                 with ``use_text_logits=False``). Defaults to ``("prompt", "text_logits")``.
+            text_logits_positions: written by the loss for an actor that reads
+                it, int64 ``[*B, K]``. Defaults to ``("prompt", "text_logits_positions")``.
+            selected_text_logits: written by such an actor, ``[*B, K, vocab]``.
+                Defaults to ``("prompt", "selected_text_logits")``.
             labels, label_mask, segment_ids: the prompts ``[*B, L]`` (text terms only).
             call_target: the call targets, bool or 0/1 ``[*B, 1]`` or ``[*B]``
                 (read only with ``call_coef > 0``). Defaults to ``("evidence", "keyframe")``.
@@ -178,6 +204,8 @@ class MaskedBCLoss(LossModule):
         action_is_pad: NestedKey = schema.ACTION_IS_PAD_KEY
         action_logits: NestedKey = schema.ACTION_LOGITS_KEY
         text_logits: NestedKey = schema.TEXT_LOGITS_KEY
+        text_logits_positions: NestedKey = schema.TEXT_LOGITS_POSITIONS_KEY
+        selected_text_logits: NestedKey = schema.SELECTED_TEXT_LOGITS_KEY
         labels: NestedKey = schema.LABELS_KEY
         label_mask: NestedKey = schema.LABEL_MASK_KEY
         segment_ids: NestedKey = schema.SEGMENT_IDS_KEY
@@ -213,6 +241,7 @@ class MaskedBCLoss(LossModule):
         use_text_logits: bool = True,
         label_sigma: float = 0.0,
         call_coef: float = 0.0,
+        select_text_positions: bool = True,
     ) -> None:
         super().__init__()
         if scheme not in SCHEMES:
@@ -240,6 +269,9 @@ class MaskedBCLoss(LossModule):
         self.reduction = reduction
         self.normalization = normalization
         self._call_logits_only = isinstance(actor_network, VLAWrapperBase)
+        self.select_text_positions = bool(select_text_positions) and bool(
+            getattr(actor_network, "reads_text_logits_positions", False)
+        )
         self.convert_to_functional(actor_network, "actor_network")
 
     @property
@@ -326,6 +358,32 @@ class MaskedBCLoss(LossModule):
                 )
             call_target = (call_target.reshape(batch_shape) != 0).long()  # bool or 0/1 -> class 0 (act) / 1 (call)
         data = tensordict.copy()
+        if self.use_text_logits:
+            hint = "Build the prompts with PromptTransform(policy.prompt_builder, scheme=...)"
+            labels = self._get(tensordict, keys.labels, "labels", hint)
+            label_mask = self._get(tensordict, keys.label_mask, "label_mask", hint).bool()
+            segments = self._get(tensordict, keys.segment_ids, "segment_ids", hint)
+            shape = tuple(labels.shape)
+            for name, value in (("label_mask", label_mask), ("segment_ids", segments)):
+                if tuple(value.shape) != shape:
+                    raise ValueError(f"{name} has shape {tuple(value.shape)} but labels has {shape}: rebuild the prompts.")
+            if shape[:-1] != batch_shape:
+                raise ValueError(
+                    f"prompts {shape} must be [*B, L] with *B = {list(batch_shape)} (the targets' batch)."
+                )
+            # Position i predicts token i + 1; labels of unsupervised positions are replaced before use.
+            target_mask = label_mask[..., 1:]
+            target_segments = segments[..., 1:]
+            sep_mask = target_mask & (target_segments == SEGMENT_SEPARATOR)
+            if self.supervises_text:
+                text_mask = target_mask & (target_segments == SEGMENT_EVIDENCE)
+            else:
+                text_mask = torch.zeros_like(target_mask)
+            used = sep_mask | text_mask
+            text_labels = torch.where(used, labels[..., 1:], torch.zeros_like(labels[..., 1:]))
+            if self.select_text_positions:
+                positions, valid = _supervised_positions(used)
+                data.set(keys.text_logits_positions, positions)
         with self.actor_network_params.to_module(self.actor_network):
             if self._call_logits_only:
                 data = self.actor_network(data, logits_only=True)
@@ -360,34 +418,33 @@ class MaskedBCLoss(LossModule):
         sep_sum, sep_count, text_sum, text_count = zeros, zeros.long(), zeros, zeros.long()
         sep_hits = text_hits = torch.zeros((), dtype=torch.long, device=action_sum.device)
         if self.use_text_logits:
-            hint = "Build the prompts with PromptTransform(policy.prompt_builder, scheme=...)"
-            text_logits = self._get(data, keys.text_logits, "text_logits",
-                                    f"The actor {type(self.actor_network).__name__} must write the text logits [*B, L, vocab] "
-                                    "(InContextVLA writes them when the data carry prompts: build them with "
-                                    "PromptTransform(policy.prompt_builder, scheme=...))")
-            labels = self._get(tensordict, keys.labels, "labels", hint)
-            label_mask = self._get(tensordict, keys.label_mask, "label_mask", hint).bool()
-            segments = self._get(tensordict, keys.segment_ids, "segment_ids", hint)
-            shape = tuple(labels.shape)
-            for name, value in (("label_mask", label_mask), ("segment_ids", segments)):
-                if tuple(value.shape) != shape:
-                    raise ValueError(f"{name} has shape {tuple(value.shape)} but labels has {shape}: rebuild the prompts.")
-            if shape[:-1] != batch_shape or tuple(text_logits.shape[:-1]) != shape:
-                raise ValueError(
-                    f"prompts {shape} and text logits {tuple(text_logits.shape)} must be [*B, L] and [*B, L, vocab] "
-                    f"with *B = {list(batch_shape)} (the targets' batch)."
+            if self.select_text_positions:
+                selected = self._get(
+                    data, keys.selected_text_logits, "selected_text_logits",
+                    f"The actor {type(self.actor_network).__name__} declares reads_text_logits_positions and must "
+                    "write the text logits at text_logits_positions [*B, K, vocab] (InContextVLA writes them when the "
+                    "data carry prompts: build them with PromptTransform(policy.prompt_builder, scheme=...))",
                 )
-            # Position i predicts token i + 1; labels of unsupervised positions are replaced before use.
-            target_mask = label_mask[..., 1:]
-            target_segments = segments[..., 1:]
-            sep_mask = target_mask & (target_segments == SEGMENT_SEPARATOR)
-            if self.supervises_text:
-                text_mask = target_mask & (target_segments == SEGMENT_EVIDENCE)
+                if tuple(selected.shape[:-1]) != tuple(positions.shape):
+                    raise ValueError(
+                        f"selected text logits {tuple(selected.shape)} must be [*B, K, vocab] with [*B, K] = "
+                        f"{list(positions.shape)} (the text_logits_positions)."
+                    )
+                # the supervised positions only: [*B, K] (padding entries masked by `valid`)
+                logits, text_labels = selected, text_labels.gather(-1, positions)
+                sep_mask = sep_mask.gather(-1, positions) & valid
+                text_mask = text_mask.gather(-1, positions) & valid
             else:
-                text_mask = torch.zeros_like(target_mask)
-            used = sep_mask | text_mask
-            text_labels = torch.where(used, labels[..., 1:], torch.zeros_like(labels[..., 1:]))
-            logits = text_logits[..., :-1, :]
+                text_logits = self._get(data, keys.text_logits, "text_logits",
+                                        f"The actor {type(self.actor_network).__name__} must write the text logits [*B, L, vocab] "
+                                        "(InContextVLA writes them when the data carry prompts: build them with "
+                                        "PromptTransform(policy.prompt_builder, scheme=...))")
+                if tuple(text_logits.shape[:-1]) != shape:
+                    raise ValueError(
+                        f"prompts {shape} and text logits {tuple(text_logits.shape)} must be [*B, L] and [*B, L, vocab] "
+                        f"with *B = {list(batch_shape)} (the targets' batch)."
+                    )
+                logits = text_logits[..., :-1, :]
             token_nll = -logits.float().log_softmax(-1).gather(-1, text_labels.unsqueeze(-1)).squeeze(-1)
             hits = logits.argmax(-1) == text_labels
             zero_nll = torch.zeros_like(token_nll)

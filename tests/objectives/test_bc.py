@@ -404,3 +404,46 @@ def test_gaussian_targets_give_credit_to_near_misses_and_keep_the_mask():
     assert 0 <= float(out["action_bin_error"]) <= 255
     with pytest.raises(ValueError, match=r"label_sigma must be >= 0 bins"):
         MaskedBCLoss(policy, label_sigma=-1.0)
+
+
+@pytest.mark.parametrize("scheme", ["inject-action-only", "inject-supervise-text", "generate"])
+def test_text_logits_at_the_supervised_positions_only_give_the_same_loss_and_gradients(scheme):
+    """select_text_positions (the default with InContextVLA) against the dense [*B, L, vocab] path."""
+    policy = _policy()
+    td = _data(policy, scheme, pad=PAD)  # row 1 has no caption: rows differ in supervised positions
+    sparse_fn = MaskedBCLoss(policy, scheme=scheme, text_coef=0.5)
+    dense_fn = MaskedBCLoss(policy, scheme=scheme, text_coef=0.5, select_text_positions=False)
+    assert sparse_fn.select_text_positions and not dense_fn.select_text_positions
+    sparse, dense = _loss_and_grads(sparse_fn, td), _loss_and_grads(dense_fn, td)
+    for key in dense[0].keys():
+        torch.testing.assert_close(sparse[0][key], dense[0][key], rtol=1e-6, atol=1e-7, msg=key)
+    for name in dense[1]:
+        torch.testing.assert_close(sparse[1][name], dense[1][name], rtol=1e-5, atol=1e-7, msg=name)
+    if scheme != "inject-action-only":
+        assert float(dense[0]["num_text_tokens"]) > 0
+
+
+def test_the_policy_writes_the_logits_of_the_asked_positions():
+    policy = _policy()
+    td = _data(policy, "inject-supervise-text")
+    dense = policy(td.copy(), logits_only=True)[PROMPT, "text_logits"]  # [3, L, vocab]
+    positions = torch.tensor([[0, 5, 7], [2, 2, 0], [9, 1, 3]])
+    asked = policy(td.copy().set((PROMPT, "text_logits_positions"), positions), logits_only=True)
+    assert (PROMPT, "text_logits") not in asked.keys(True)  # the [*B, L, vocab] tensor is never built
+    selected = asked[PROMPT, "selected_text_logits"]
+    assert selected.shape == (3, 3, dense.shape[-1])
+    for row in range(3):
+        torch.testing.assert_close(selected[row], dense[row, positions[row]], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match=r"text_logits_positions.* must lie in \[0, "):
+        policy(td.copy().set((PROMPT, "text_logits_positions"), positions + 1000), logits_only=True)
+    with pytest.raises(ValueError, match=r"must be int64 \[\*B, K\] with \*B = \[3\]"):
+        policy(td.copy().set((PROMPT, "text_logits_positions"), positions.float()), logits_only=True)
+
+
+def test_supervised_positions_are_ascending_and_padded():
+    from talker_rl.objectives._bc import _supervised_positions
+
+    used = torch.tensor([[False, True, False, True], [False, False, False, False], [True, False, False, False]])
+    positions, valid = _supervised_positions(used)
+    assert positions.tolist() == [[1, 3], [0, 0], [0, 0]]
+    assert valid.tolist() == [[True, True], [False, False], [True, False]]
