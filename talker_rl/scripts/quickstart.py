@@ -92,6 +92,8 @@ class QuickstartConfig:
     """greedy readout of the action bins (train-sft --action-decode)"""
     number_embedding: bool = True
     """value-aware embeddings of the caption's numbers (train-sft --number-embedding), both policies"""
+    parallel_collect: bool = True
+    """collect the demos in up to 4 worker processes on torchrl's MultiSyncCollector (2+ cores; the same episodes, stored in seed order)"""
     parallel_train: bool = True
     """train the policies at the same time, one process and one thread each (2+ cores)"""
     parallel_eval: bool = True
@@ -298,6 +300,8 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     Raises:
         ValueError: for an unknown env name (from :func:`~talker_rl.envs.make_env`).
     """
+    import os
+
     import torch
 
     from talker_rl.data import EvidenceConfig, annotate_demos
@@ -315,9 +319,13 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     expert = {}
     if config.markov_expert and config.env.startswith("robosuite:"):
         expert = {"expert_yaw": "none", "expert_grasp_steps": 5, "expert_descend_tol": 0.012}
+    # worker processes play the seeds seed + w, seed + w + W, ...; the demo directory stores them by index, so
+    # the demos (and the policies trained on them) are those of one process
+    workers = min(4, os.cpu_count() or 1, config.demos) if config.parallel_collect else 1
+    collectors = {"collector": "multi", "workers": workers} if workers > 1 else {}
     collected = collect(
         CollectConfig(env=config.env, episodes=config.demos, out=str(demos), seed=config.seed,
-                      image_size=config.image_size, videos=0, logger="none", **expert),
+                      image_size=config.image_size, videos=0, logger="none", **expert, **collectors),
         progress=progress,
     )
     seconds["collect"] = time.perf_counter() - tick

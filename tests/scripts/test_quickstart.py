@@ -13,7 +13,7 @@ from talker_rl.scripts.quickstart import QuickstartConfig, run
 def test_tiny_quickstart_writes_the_report(tmp_path):
     config = QuickstartConfig(env="testing:point", out=str(tmp_path / "qs"), demos=3, image_size=32, steps=10,
                               batch_size=8, chunk_size=4, eval_episodes=2, max_steps=8, tiny=True, threads=1,
-                              parallel_train=False, parallel_eval=False)
+                              parallel_train=False, parallel_eval=False, parallel_collect=False)
     summary = run(config, progress=False)
     report = (tmp_path / "qs" / "report.md").read_text()
     rows = [line for line in report.splitlines() if line.startswith("| BC |") or line.startswith("| In-Context |")]
