@@ -7,7 +7,7 @@ data is readable by torchrl's VLA transforms, policies and losses.
 
 Shapes below omit the batch dimensions. ``A`` is the number of arms, ``K`` the
 number of task objects (padded with a mask where it varies), ``T`` the number
-of tools.
+of tools, ``L`` the prompt length, ``P`` the prompt positions a loss supervises.
 """
 from __future__ import annotations
 
@@ -170,7 +170,7 @@ GRIPPER_OPEN_KEY: NestedKey = (ROBOT_KEY, "gripper_open")
 PRIVILEGED_KEY: NestedKey = "privileged"
 #: Task objects' world positions, float32 ``[K, 3]``.
 OBJECT_POS_KEY: NestedKey = (PRIVILEGED_KEY, "object_pos")
-#: Task objects' instance ids in the segmentation, int64 ``[K]``.
+#: Task objects' instance ids in the segmentation, int64 ``[P]``.
 OBJECT_IDS_KEY: NestedKey = (PRIVILEGED_KEY, "object_ids")
 #: Task objects' names, one str per slot (NonTensorStack ``[K]``), aligned with
 #: the ids. Kept at the root rather than under ``"privileged"``: torchrl 0.14.1's
@@ -200,7 +200,7 @@ OBJECTS_UV_KEY: NestedKey = (EVIDENCE_KEY, "objects", "uv")
 OBJECTS_DEPTH_KEY: NestedKey = (EVIDENCE_KEY, "objects", "depth")
 #: Localisation confidence in [0, 1], float32 ``[K]``.
 OBJECTS_SCORE_KEY: NestedKey = (EVIDENCE_KEY, "objects", "score")
-#: Which tool localised the object, int64 ``[K]`` (see ``SOURCE_*``).
+#: Which tool localised the object, int64 ``[P]`` (see ``SOURCE_*``).
 OBJECTS_SOURCE_KEY: NestedKey = (EVIDENCE_KEY, "objects", "source")
 #: Object slot in use, bool ``[K]``.
 OBJECTS_MASK_KEY: NestedKey = (EVIDENCE_KEY, "objects", "mask")
@@ -319,13 +319,13 @@ GENERATED_CAPTION_KEY: NestedKey = "generated_caption"
 #: pass (``InContextVLA(..., logits_only=True)``) and read by
 #: :class:`~talker_rl.objectives.MaskedBCLoss`.
 TEXT_LOGITS_KEY: NestedKey = (PROMPT_KEY, "text_logits")
-#: The prompt positions whose next-token logits a loss needs, int64 ``[K]``
-#: (ascending; padding repeats position 0), written by
+#: The prompt positions whose next-token logits a loss needs, int64 ``[P]``
+#: (ascending; a row with fewer repeats position 0), written by
 #: :class:`~talker_rl.objectives.MaskedBCLoss` before its teacher-forced pass:
 #: a policy that reads it writes :data:`SELECTED_TEXT_LOGITS_KEY` instead of
-#: :data:`TEXT_LOGITS_KEY`, the LM head applied at ``K`` positions, not ``L``.
+#: :data:`TEXT_LOGITS_KEY`, the LM head applied at ``P`` positions, not ``L``.
 TEXT_LOGITS_POSITIONS_KEY: NestedKey = (PROMPT_KEY, "text_logits_positions")
-#: Next-token logits at :data:`TEXT_LOGITS_POSITIONS_KEY`, float ``[K, vocab]``.
+#: Next-token logits at :data:`TEXT_LOGITS_POSITIONS_KEY`, float ``[P, vocab]``.
 SELECTED_TEXT_LOGITS_KEY: NestedKey = (PROMPT_KEY, "selected_text_logits")
 #: Segment codes of ``SEGMENT_IDS_KEY`` (shared by the prompt builder and the
 #: losses, which never import the policy package).

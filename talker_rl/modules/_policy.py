@@ -27,9 +27,9 @@ carries prompts (``("prompt", "input_ids" | "attention_mask" |
 over them, which also writes ``("prompt", "text_logits")`` ``[*B, L, vocab]``
 (position ``i`` predicts token ``i + 1``): the keys
 :class:`~talker_rl.objectives.MaskedBCLoss` reads. When the tensordict also
-carries ``("prompt", "text_logits_positions")`` ``[*B, K]`` (the loss writes
-the positions it supervises), the LM head runs at those ``K`` positions only
-and ``("prompt", "selected_text_logits")`` ``[*B, K, vocab]`` is written
+carries ``("prompt", "text_logits_positions")`` ``[*B, P]`` (the loss writes
+the positions it supervises), the LM head runs at those ``P`` positions only
+and ``("prompt", "selected_text_logits")`` ``[*B, P, vocab]`` is written
 instead: the same logits, without the ``[*B, L, vocab]`` tensor that costs
 more than the backbone when ``L`` is long and few positions are supervised. Without prompts the
 policy builds its acting prompt from the instruction and the caption (the
@@ -807,7 +807,7 @@ class InContextVLA(VLAWrapperBase):
         else:
             if tuple(positions.shape[:-1]) != tuple(batch_shape) or positions.dtype != torch.int64:
                 raise ValueError(
-                    f"{keys.text_logits_positions!r} must be int64 [*B, K] with *B = {list(batch_shape)}, got "
+                    f"{keys.text_logits_positions!r} must be int64 [*B, P] with *B = {list(batch_shape)}, got "
                     f"{positions.dtype} {tuple(positions.shape)}."
                 )
             index = positions.reshape(-1, positions.shape[-1], 1).to(hidden.device)

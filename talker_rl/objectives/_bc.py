@@ -8,8 +8,8 @@ forward has no data-dependent Python branch (shapes only), so it can be
 ``vmap``-ed and compiled, except for one opt-out shortcut: with an actor that
 declares ``reads_text_logits_positions`` (:class:`~talker_rl.modules.InContextVLA`)
 the loss writes the prompt positions it supervises at ``text_logits_positions``
-``[*B, K]`` (K: the most supervised positions of a row, read from the data) and
-reads the actor's ``selected_text_logits`` ``[*B, K, vocab]`` there instead of
+``[*B, P]`` (P: the most supervised positions of a row, read from the data) and
+reads the actor's ``selected_text_logits`` ``[*B, P, vocab]`` there instead of
 the ``[*B, L, vocab]`` text logits; ``select_text_positions=False`` turns it off
 (for ``vmap`` / ``torch.compile``). Both give the same terms.
 
@@ -103,8 +103,8 @@ _NORMALIZATIONS = ("group_mean", "sum")
 
 
 def _supervised_positions(used: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The supervised positions of each row of ``used`` ``[*B, P]``, ascending: ``(positions, valid)`` ``[*B, K]``
-    with ``K`` the most of any row; a shorter row is padded with position 0, marked invalid."""
+    """The supervised positions of each row of ``used`` ``[*B, L - 1]``, ascending: ``(positions, valid)``
+    ``[*B, P]`` with ``P`` the most of any row; a shorter row is padded with position 0, marked invalid."""
     width = used.shape[-1]
     count = int(used.sum(-1).max()) if used.numel() else 0
     order = torch.arange(width, device=used.device).expand_as(used)
@@ -190,8 +190,8 @@ class MaskedBCLoss(LossModule):
             text_logits: written by the actor, ``[*B, L, vocab]`` (not read
                 with ``use_text_logits=False``). Defaults to ``("prompt", "text_logits")``.
             text_logits_positions: written by the loss for an actor that reads
-                it, int64 ``[*B, K]``. Defaults to ``("prompt", "text_logits_positions")``.
-            selected_text_logits: written by such an actor, ``[*B, K, vocab]``.
+                it, int64 ``[*B, P]``. Defaults to ``("prompt", "text_logits_positions")``.
+            selected_text_logits: written by such an actor, ``[*B, P, vocab]``.
                 Defaults to ``("prompt", "selected_text_logits")``.
             labels, label_mask, segment_ids: the prompts ``[*B, L]`` (text terms only).
             call_target: the call targets, bool or 0/1 ``[*B, 1]`` or ``[*B]``
@@ -422,15 +422,15 @@ class MaskedBCLoss(LossModule):
                 selected = self._get(
                     data, keys.selected_text_logits, "selected_text_logits",
                     f"The actor {type(self.actor_network).__name__} declares reads_text_logits_positions and must "
-                    "write the text logits at text_logits_positions [*B, K, vocab] (InContextVLA writes them when the "
+                    "write the text logits at text_logits_positions [*B, P, vocab] (InContextVLA writes them when the "
                     "data carry prompts: build them with PromptTransform(policy.prompt_builder, scheme=...))",
                 )
                 if tuple(selected.shape[:-1]) != tuple(positions.shape):
                     raise ValueError(
-                        f"selected text logits {tuple(selected.shape)} must be [*B, K, vocab] with [*B, K] = "
+                        f"selected text logits {tuple(selected.shape)} must be [*B, P, vocab] with [*B, P] = "
                         f"{list(positions.shape)} (the text_logits_positions)."
                     )
-                # the supervised positions only: [*B, K] (padding entries masked by `valid`)
+                # the supervised positions only: [*B, P] (padding entries masked by `valid`)
                 logits, text_labels = selected, text_labels.gather(-1, positions)
                 sep_mask = sep_mask.gather(-1, positions) & valid
                 text_mask = text_mask.gather(-1, positions) & valid

@@ -436,7 +436,7 @@ def test_the_policy_writes_the_logits_of_the_asked_positions():
         torch.testing.assert_close(selected[row], dense[row, positions[row]], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match=r"text_logits_positions.* must lie in \[0, "):
         policy(td.copy().set((PROMPT, "text_logits_positions"), positions + 1000), logits_only=True)
-    with pytest.raises(ValueError, match=r"must be int64 \[\*B, K\] with \*B = \[3\]"):
+    with pytest.raises(ValueError, match=r"must be int64 \[\*B, P\] with \*B = \[3\]"):
         policy(td.copy().set((PROMPT, "text_logits_positions"), positions.float()), logits_only=True)
 
 
