@@ -34,6 +34,7 @@ __all__ = [
     "ALIGN_PHRASES",
     "SAME_DEPTH_PHRASES",
     "DEPTH_HINTS",
+    "DEPTH_HINT_CLAUSES",
     "DEPTH_ADVERBS",
     "GRIP_PHRASES",
     "UNLOCATED_PHRASES",
@@ -180,6 +181,9 @@ DEPTH_HINTS: dict[int, list[str]] = {
         "keep the gripper at its depth",
     ],
 }
+#: The hints of :data:`DEPTH_HINTS` that are whole clauses, not verb phrases: they cannot follow
+#: "I should" / "the left gripper should".
+DEPTH_HINT_CLAUSES: frozenset[str] = frozenset({"no depth change is needed"})
 
 #: Depth-difference adverbs and the ``|depth difference|`` range they state.
 DEPTH_ADVERBS: dict[str, tuple[float, float]] = {

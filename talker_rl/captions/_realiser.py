@@ -557,6 +557,9 @@ class CaptionEngine:
                 rel = "nearer" if sign > 0 else "farther"
                 comparative = f"{s_mention} is {self._adverb(abs(diff), rng)}{rng.choice(self.lexicon.relations[rel])} {r_mention}"
                 return f"{comparative}, so {hint}"
+            if (ego or R.eid != GRIPPER) and hint in lx.DEPTH_HINT_CLAUSES:
+                # "I should" / "<gripper> should" take a verb phrase ("I should no depth change is needed")
+                hint = rng.choice([h for h in lx.DEPTH_HINTS[sign] if h not in lx.DEPTH_HINT_CLAUSES])
             if ego:
                 return rng.choice([f"to reach {s_mention}, I should {hint}", f"I should {hint} to reach {s_mention}"])
             if R.eid != GRIPPER:  # several arms: name the gripper that should move

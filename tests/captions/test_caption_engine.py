@@ -362,3 +362,19 @@ def test_an_object_sharing_its_name_with_the_target_is_left_unnamed():
     assert pool and len(set(pool)) == len(pool)
     for text in pool:
         assert_faithful(t, text)
+
+
+def test_the_gripper_is_never_told_it_should_a_whole_clause():
+    """'I should' / '<gripper> should' take a verb phrase: never 'I should no depth change is needed'."""
+    from talker_rl.captions._lexicon import DEPTH_HINT_CLAUSES, DEPTH_HINTS
+
+    assert DEPTH_HINT_CLAUSES <= set(DEPTH_HINTS[0])
+    # the cube at the gripper's depth (sign 0), actionable hints only, from the gripper's point of view
+    t = EvidenceTuple.build(grippers=[GripperEvidence((40.0, 30.0), depth=0.60, open=True)],
+                            objects=[ObjectEvidence("cube", (46.0, 52.0), depth=0.61)], image_size=84)
+    options = {"frame_weights": {"egocentric": 1}, "depth_weights": {"actionable": 1},
+               "modality_weights": {"relative": 1}, "max_verbosity": 1}
+    captions = [c for seed in range(12) for c in CaptionEngine(seed=seed, **options).pool(t)]
+    assert any("I should" in c for c in captions)
+    assert not [c for c in captions if re.search("should (" + "|".join(DEPTH_HINT_CLAUSES) + ")", c)]
+    assert any("no depth change is needed" in c for c in captions)  # where it reads well, the clause stays
