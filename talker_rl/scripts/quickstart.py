@@ -48,6 +48,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 from talker_rl.envs._registry import DEFAULT_ENV
 
@@ -98,6 +99,14 @@ class QuickstartConfig:
     """train the policies at the same time, one process and one thread each (2+ cores)"""
     parallel_eval: bool = True
     """evaluate the policies at the same time, one process and one thread each (2+ cores; the same episodes)"""
+    image_grid_size: int = 10
+    """image tokens per side: 10 = the 10 x 10 patches of 8 px at 84 px, unpooled (docs/recipe.md round 7); 4 = averaged into 4 x 4 cells (train-sft --image-grid-size)"""
+    caption_modality: Literal["any", "absolute", "relative", "qualitative"] = "relative"
+    """In-Context captions' reference modality (EvidenceConfig; relative: pixel offsets, docs/recipe.md round 9; any: the full renderer)"""
+    caption_frame: Literal["any", "egocentric", "allocentric", "object"] = "egocentric"
+    """In-Context captions' referential frame (EvidenceConfig; egocentric: from the gripper)"""
+    caption_max_verbosity: int = 1
+    """In-Context captions' longest level, 1 (the gripper-target relation only) .. 4 (EvidenceConfig)"""
     hidden_size: int = 64
     """width of the policy's language model (train-sft --hidden-size)"""
     num_layers: int = 2
@@ -117,6 +126,13 @@ class QuickstartConfig:
         for name in ("demos", "steps", "batch_size", "chunk_size", "eval_episodes", "hidden_size", "num_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        from talker_rl.data import EvidenceConfig
+
+        # the caption fields' own checks (named, with the allowed values), before any work
+        EvidenceConfig(caption_modality=self.caption_modality, caption_frame=self.caption_frame,
+                       caption_max_verbosity=self.caption_max_verbosity)
+        if self.image_grid_size < 1:
+            raise ValueError(f"image_grid_size must be >= 1 image tokens per side, got {self.image_grid_size}.")
         for name in ("max_steps", "period", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
@@ -336,14 +352,15 @@ def run(config: QuickstartConfig, *, progress: bool = True) -> dict:
     # (short prompts: carrying them to every row makes In-Context training 2.5x slower)
     annotation = EvidenceConfig(
         backend="oracle", period=max(1, config.period // config.chunk_size), decision_every=config.chunk_size,
-        seed=config.seed, invalid="abstain",
+        seed=config.seed, invalid="abstain", caption_modality=config.caption_modality,
+        caption_frame=config.caption_frame, caption_max_verbosity=config.caption_max_verbosity,
     )
     engine = annotate_demos(demos, out / "demos-annotated", annotation)
     (out / "data_engine.json").write_text(json.dumps(engine, indent=1, default=str))
     seconds["annotate"] = time.perf_counter() - tick
 
     model = _TINY_MODEL if config.tiny else {"hidden_size": config.hidden_size, "num_layers": config.num_layers,
-                                              "num_heads": 2}
+                                              "num_heads": 2, "image_grid_size": config.image_grid_size}
     recipe = {"normalize_state": config.normalize_state, "label_sigma": config.label_sigma,
               "action_decode": config.action_decode, "number_embedding": config.number_embedding}
     runs = {"BC": (demos, "inject-action-only", "bc", "none"),
