@@ -35,8 +35,21 @@ def test_tiny_quickstart_writes_the_report(tmp_path):
     assert summary["demo_success_rate"] == 1.0  # the point expert always succeeds
     # the In-Context policy's eval used the annotation it was trained on
     results = json.loads((tmp_path / "qs" / "eval-in-context" / "results.json").read_text())
-    assert results["protocol"]["annotation"] == json.loads(
-        (tmp_path / "qs" / "demos-annotated" / "annotation.json").read_text())
+    annotation = json.loads((tmp_path / "qs" / "demos-annotated" / "annotation.json").read_text())
+    assert results["protocol"]["annotation"] == annotation
+    # the quickstart's captions: the cube's offset from the gripper only (docs/recipe.md round 9)
+    assert (annotation["caption_modality"], annotation["caption_frame"], annotation["caption_max_verbosity"]) == (
+        "relative", "egocentric", 1)
+
+
+@pytest.mark.parametrize("fields, match", [
+    ({"caption_modality": "offset"}, r"Unknown caption_modality 'offset'. Available: \['any', 'absolute'"),
+    ({"caption_max_verbosity": 5}, r"caption_max_verbosity must be an integer in 1..4 .* got 5"),
+    ({"image_grid_size": 0}, r"image_grid_size must be >= 1 image tokens per side, got 0"),
+])
+def test_bad_options(fields, match):
+    with pytest.raises(ValueError, match=match):
+        QuickstartConfig(**fields)
 
 
 def test_annotate_demos_keeps_the_episodes_and_adds_captions(tmp_path):
