@@ -28,17 +28,20 @@ the same command left there:
    overlay video, the data-engine table, and the exact settings.
 
 The defaults (robosuite Lift, 50 demos at 84 px from the expert that never
-turns the hand and lifts while its fingers still close, a width-64 2-layer
-policy trained for 2000 steps of batch 32 with the recipe of docs/recipe.md
-(Gaussian action targets, local-mean readout, normalised state, value-aware
-number embeddings), both policies trained at the same time in two processes,
-10 evaluation episodes of at most 120 steps per policy, replanning every 4
-steps, both evaluations at the same time) took 21 minutes on 2 otherwise idle
-CPU cores (collect 2.5 min, annotate 0.3, train 15.7, evaluation 2); on cores
-shared with other work it takes about twice that. Measured on that run: BC
-4/10 and In-Context 3/10 successes, counterfactual-probe follow 0.07: the run
-shows the pipeline working end to end and policies that succeed, not the
-paper's numbers (docs/results/quickstart_report.md).
+turns the hand and lifts while its fingers still close, collected in up to 4
+worker processes; In-Context captions that state the cube's pixel offset from
+the gripper and its depth, docs/recipe.md round 9; a width-64 2-layer policy
+reading the 10 x 10 image patches unpooled, trained for 2000 steps of batch 32
+with the recipe of docs/recipe.md (Gaussian action targets, local-mean readout,
+normalised state, value-aware number embeddings), both policies trained at the
+same time in two processes, 10 evaluation episodes of at most 120 steps per
+policy, replanning every 4 steps, both evaluations at the same time) took
+12 min 44 s on 2 otherwise idle CPU cores (collect 75 s, annotate 9, train 617,
+evaluation 44); on cores shared with other work it takes about twice that.
+Measured on that run: BC 10/10 and In-Context 9/10 successes,
+counterfactual-probe follow 0.17: the run shows the pipeline working end to
+end and policies that succeed, not the paper's numbers
+(docs/results/quickstart_report.md).
 ``--tiny`` shrinks the model and the steps for tests and smoke runs.
 """
 from __future__ import annotations
