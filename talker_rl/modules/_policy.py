@@ -813,7 +813,7 @@ class InContextVLA(VLAWrapperBase):
             index = positions.reshape(-1, positions.shape[-1], 1).to(hidden.device)
             if index.numel() and not bool(((index >= 0) & (index < length)).all()):
                 raise ValueError(f"{keys.text_logits_positions!r} must lie in [0, {length}) (the prompt length).")
-            picked = hidden.gather(1, index.expand(-1, -1, hidden.shape[-1]))  # [N, K, D]
+            picked = hidden.gather(1, index.expand(-1, -1, hidden.shape[-1]))  # [N, P, D]
             self._selected_text_logits = self.text_logits(picked).reshape(*batch_shape, positions.shape[-1], -1)
         if self.call_head is not None and self._want_call:
             self._call_logits = self.call_logits(outputs.get("hidden"), segments.reshape(-1, length).to(images.device))
