@@ -43,6 +43,7 @@ __all__ = [
     "ENSEMBLE_VALID_KEY",
     "ACTION_IS_PAD_KEY",
     "ACTION_TOKENS_KEY",
+    "RELATIVE_ACTION_CHUNK_KEY",
     "validate_vla_tensordict",
     # environment outputs
     "DEPTH_KEY",
@@ -348,6 +349,14 @@ ENSEMBLE_KEY: NestedKey = "temporal_ensemble"
 ENSEMBLE_PREDICTIONS_KEY: NestedKey = (ENSEMBLE_KEY, "predictions")
 #: Which entries of ``ENSEMBLE_PREDICTIONS_KEY`` hold a prediction, bool ``[H, H]``.
 ENSEMBLE_VALID_KEY: NestedKey = (ENSEMBLE_KEY, "valid")
+
+
+# -- relative actions (talker_rl.modules.RelativeActionChunk) -----------------
+#: The action chunk relative to the state at its first step, float ``[H, A]``:
+#: ``(chunk - state) / scale`` on the relative dimensions (clamped to the
+#: action bounds), the chunk itself on the others; what the policy's action
+#: tokens encode when it is built with ``relative_action_dims``.
+RELATIVE_ACTION_CHUNK_KEY: NestedKey = ("relative_action", "chunk")
 
 
 # -- seeded collection (talker_rl.collectors) -------------------------------

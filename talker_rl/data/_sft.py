@@ -14,7 +14,11 @@ read the storage ``"index"`` that ``TensorDictReplayBuffer.sample`` writes):
    ``action_is_pad`` ``[B, H]``. Chunks never cross an episode: they are
    computed once with torchrl's :class:`~torchrl.envs.transforms.ActionChunkTransform`
    over the action and episode columns only (``N x H x A`` floats; no image is read).
-3. :class:`~torchrl.envs.transforms.ActionTokenizerTransform`: the target
+3. ``relative_actions`` only (a :class:`~talker_rl.modules.RelativeActionChunk`,
+   the policy's ``relative_actions``): the chunk relative to the row's own
+   state, ``("relative_action", "chunk")``; the tokens then encode it and
+   ``("vla_action", "chunk")`` stays the demos' absolute chunk.
+   :class:`~torchrl.envs.transforms.ActionTokenizerTransform`: the target
    bins ``("vla_action", "tokens")`` ``[B, H, A]``.
 4. ``captions="none"`` only: :class:`BlankCaptions` (plain behaviour cloning).
 5. ``augment`` (optional): an image augmentation transform.
@@ -335,6 +339,7 @@ def make_sft_buffer(
     transforms: Sequence[Transform] = (),
     prefetch: int = 0,
     device: torch.device | str | None = None,
+    relative_actions: Transform | None = None,
 ) -> SFTDataset:
     """The SFT dataset over a demo directory's replay buffer (see the module docstring).
 
@@ -358,6 +363,9 @@ def make_sft_buffer(
         device (torch.device or str, optional): where ``sample()`` and
             ``rows()`` put the batches (the policy's device). Defaults to
             None: left on the CPU, where the storage is.
+        relative_actions (RelativeActionChunk, optional): tokenize the chunk
+            relative to each row's state (the policy's ``relative_actions``,
+            None for a policy of absolute actions). Defaults to None.
 
     Returns:
         An :class:`SFTDataset`.
@@ -430,10 +438,17 @@ def make_sft_buffer(
     chunked = ActionChunkTransform(int(chunk_size))(
         TensorDict({schema.ACTION_KEY: actions, ("next", "done"): done}, batch_size=[steps])
     )
-    parts = [
-        GatherActionChunks(chunked.get(schema.ACTION_CHUNK_KEY), chunked.get(schema.ACTION_IS_PAD_KEY)),
-        ActionTokenizerTransform(action_tokenizer, in_key=schema.ACTION_CHUNK_KEY, out_key=schema.ACTION_TOKENS_KEY),
-    ]
+    parts = [GatherActionChunks(chunked.get(schema.ACTION_CHUNK_KEY), chunked.get(schema.ACTION_IS_PAD_KEY))]
+    token_source = schema.ACTION_CHUNK_KEY
+    if relative_actions is not None:
+        if state_dim is None:
+            raise ValueError(
+                f"relative_actions tokenizes the chunk relative to the state, but the demos in {str(demos)!r} store no "
+                f"{schema.STATE_KEY!r}; collect them with the state or train on absolute actions."
+            )
+        parts.append(relative_actions)
+        token_source = relative_actions.out_key
+    parts.append(ActionTokenizerTransform(action_tokenizer, in_key=token_source, out_key=schema.ACTION_TOKENS_KEY))
     if captions == "none":
         parts.append(BlankCaptions())
     if augment is not None:

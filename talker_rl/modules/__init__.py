@@ -11,6 +11,8 @@
 * :func:`load_default_tokenizer` -- the offline BPE tokenizer shipped with the package.
 * :class:`PatchImageEncoder`, :class:`HFVisionEncoder` -- image tokens.
 * :class:`NumberEmbedding` -- value-aware offsets of number tokens (readable coordinates).
+* :class:`RelativeActionChunk` -- action chunks relative to the state (delta
+  joint targets), the action representation of ``relative_action_dims``.
 * :class:`PolicyEnsemble` -- several trained policies acting on the mean of their
   action-bin distributions (an ensemble of training seeds).
 * :class:`ToolCallingPolicy` -- policy-driven tool calls: the policy's call
@@ -30,6 +32,7 @@ from talker_rl.schema import (
     SEGMENT_IDS_KEY,
 )
 from talker_rl.modules._numbers import NumberEmbedding, number_token_values
+from talker_rl.modules._relative import RelativeActionChunk, parse_dims
 from talker_rl.modules._policy import InContextVLA, default_backbone_config
 from talker_rl.modules._ensemble import PolicyEnsemble
 from talker_rl.modules._tool_calls import ToolCallingPolicy
@@ -77,6 +80,8 @@ from talker_rl.modules._vision import (
 __all__ = [
     "InContextVLA",
     "PolicyEnsemble",
+    "RelativeActionChunk",
+    "parse_dims",
     "default_backbone_config",
     "PromptBuilder",
     "PromptTransform",

@@ -16,7 +16,8 @@ __all__ = ["PolicyEnsemble"]
 
 # the members' attributes that must agree: the ensemble mixes distributions over the same bins
 # of the same action chunk, read the same way
-_SHARED = ("action_dim", "chunk_size", "action_decode", "decode_window", "state_dim", "evidence")
+_SHARED = ("action_dim", "chunk_size", "action_decode", "decode_window", "state_dim", "evidence",
+           "relative_action_dims", "relative_action_scale")
 
 
 class PolicyEnsemble(TensorDictModuleBase):
@@ -162,6 +163,8 @@ class PolicyEnsemble(TensorDictModuleBase):
                 chunk = first.decode_local_mean(probs.clamp_min(1e-30).log())
             else:
                 chunk = first.action_tokenizer.decode(tokens)
+        if hasattr(first, "absolute_chunk"):  # relative bins: the step from the state
+            chunk = first.absolute_chunk(chunk, tensordict)
         tensordict.set(self.tokens_key, tokens)
         tensordict.set(self.chunk_key, chunk.to(torch.float32))
         return tensordict

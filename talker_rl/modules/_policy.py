@@ -105,6 +105,7 @@ from talker_rl.modules._prompt import (
     check_scheme,
 )
 from talker_rl.modules._numbers import NumberEmbedding, number_token_values
+from talker_rl.modules._relative import RelativeActionChunk
 from talker_rl.modules._tokenizer import SPECIAL_TOKENS, ensure_prompt_tokens, load_default_tokenizer
 from talker_rl.modules._vision import (
     PatchImageEncoder,
@@ -277,11 +278,23 @@ class InContextVLA(VLAWrapperBase):
             (see "Tool calls" in the module docstring). Needs
             ``evidence="inject"``. Defaults to False (checkpoints written
             before the option load with it off).
+        relative_action_dims (sequence of int, optional): action dimensions
+            tokenized relative to the state at the decision
+            (:class:`~talker_rl.modules.RelativeActionChunk`): their bins
+            encode ``(action - state) / relative_action_scale`` and the
+            decoded chunk is ``state + relative_action_scale * value`` (delta
+            joint targets; the grippers stay absolute). The state's same
+            dimensions must be on the action's scale. Train on
+            :func:`~talker_rl.data.make_sft_buffer` with
+            ``relative_actions=policy.relative_actions``. Defaults to None
+            (absolute actions; checkpoints written before the option load so).
+        relative_action_scale (float): state units per relative unit. Defaults to 0.25.
 
     Raises:
         ValueError: on inconsistent sizes (action bounds or tokenizer vs
             ``action_dim``, unknown ``evidence``, ``tool_calls`` with
-            ``evidence="generate"``).
+            ``evidence="generate"``); ``relative_action_dims`` without a
+            state, or naming a dimension the action or the state lacks.
 
     Examples:
         >>> from tensordict import TensorDict, NonTensorStack
@@ -359,6 +372,8 @@ class InContextVLA(VLAWrapperBase):
         return_logits: bool = False,
         logits_only: bool = False,
         tool_calls: bool = False,
+        relative_action_dims: Sequence[int] | None = None,
+        relative_action_scale: float = 0.25,
     ) -> None:
         from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -494,7 +509,51 @@ class InContextVLA(VLAWrapperBase):
         self.call_head = nn.Linear(width, 2) if self.tool_calls else None
         self._call_logits: torch.Tensor | None = None
         self._want_call = False  # inside forward / log_prob: keep the call logits of the pass
+        self.relative_actions = self._make_relative_actions(relative_action_dims, relative_action_scale, state_key)
         self._update_keys()
+
+    def _make_relative_actions(self, dims, scale, state_key) -> RelativeActionChunk | None:
+        if dims is None or len(dims) == 0:
+            return None
+        if self.state_dim is None or state_key is None:
+            raise ValueError(
+                f"relative_action_dims={list(dims)} tokenizes actions relative to the state, but the policy reads no "
+                "state (state_dim=None or state_key=None); pass the env's state_dim."
+            )
+        relative = RelativeActionChunk(
+            dims, scale=scale, low=self.action_tokenizer.low, high=self.action_tokenizer.high, state_key=state_key
+        )
+        largest = relative.dims[-1]
+        if largest >= self.action_dim or largest >= self.state_dim:
+            raise ValueError(
+                f"relative_action_dims={relative.dims} names dimension {largest}, but the action has "
+                f"action_dim={self.action_dim} and the state state_dim={self.state_dim} dimensions; name dimensions "
+                "present in both (the state's on the action's scale)."
+            )
+        return relative
+
+    @property
+    def relative_action_dims(self) -> list[int] | None:
+        """The action dimensions tokenized relative to the state (None: absolute actions)."""
+        return None if self.relative_actions is None else list(self.relative_actions.dims)
+
+    @property
+    def relative_action_scale(self) -> float | None:
+        """State units per relative unit (None: absolute actions)."""
+        return None if self.relative_actions is None else self.relative_actions.scale
+
+    def absolute_chunk(self, chunk: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """The absolute action chunk of a decoded one: relative dimensions added to the tensordict's state.
+
+        The identity for a policy without ``relative_action_dims``.
+
+        Raises:
+            KeyError: when the state is missing.
+        """
+        if self.relative_actions is None:
+            return chunk
+        state = self._require(tensordict, self._tensor_keys.state, "state_key", "Add the proprio state")
+        return self.relative_actions.absolute(chunk, state.to(chunk.device))
 
     # -- construction helpers -------------------------------------------------------
     @staticmethod
@@ -1003,6 +1062,9 @@ class InContextVLA(VLAWrapperBase):
             and out.get(chunk_key, None) is not None
         ):
             out.set(chunk_key, self.decode_local_mean(decode_logits.detach()))
+        if self.relative_actions is not None and not teacher_forced and self.output_mode != "tokens":
+            # the bins encode the step from the decision's state: the env gets absolute targets
+            out.set(chunk_key, self.absolute_chunk(out.get(chunk_key), tensordict))
         if self._selected_text_logits is not None:
             selected, self._selected_text_logits = self._selected_text_logits, None
             out.set(self._tensor_keys.selected_text_logits, selected)
@@ -1077,6 +1139,8 @@ class InContextVLA(VLAWrapperBase):
             "output_mode": self.output_mode,
             "default_interaction_type": self.default_interaction_type.name,
             "tool_calls": self.tool_calls,
+            "relative_action_dims": self.relative_action_dims,
+            "relative_action_scale": self.relative_action_scale,
             "keys": {
                 "image_key": _key_json(keys.image),
                 "state_key": _key_json(keys.state),
@@ -1186,6 +1250,8 @@ class InContextVLA(VLAWrapperBase):
             "output_mode": config["output_mode"],
             "default_interaction_type": InteractionType[config["default_interaction_type"]],
             "tool_calls": config.get("tool_calls", False),
+            "relative_action_dims": config.get("relative_action_dims"),
+            "relative_action_scale": config.get("relative_action_scale") or 0.25,
             **{name: _key_from_json(value) for name, value in config["keys"].items()},
         }
         kwargs.update(overrides)

@@ -160,6 +160,10 @@ class TrainSFTConfig:
     """lower action bound of the tokenizer, every dimension (actions are clamped)"""
     action_high: float = 1.0
     """upper action bound of the tokenizer, every dimension"""
+    relative_action_dims: str = ""
+    """action dimensions tokenized relative to the state at the decision (delta joint targets), e.g. 0-6,8-14 for the G1's two arms (grippers stay absolute); the state's same dimensions must be on the action's scale; empty: absolute actions"""
+    relative_action_scale: float = 0.25
+    """state units per relative action unit of --relative-action-dims (the bins cover +-scale around the state)"""
     use_state: bool = True
     """feed the proprio state to the policy"""
     backbone: str = ""
@@ -258,6 +262,18 @@ class TrainSFTConfig:
             raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}.")
         if self.action_high <= self.action_low:
             raise ValueError(f"action_high ({self.action_high}) must be > action_low ({self.action_low}).")
+        from talker_rl.modules import parse_dims
+
+        dims = parse_dims(self.relative_action_dims)  # ValueError naming the entry
+        if dims and not (self.relative_action_scale > 0 and math.isfinite(self.relative_action_scale)):
+            raise ValueError(
+                f"relative_action_scale must be a positive finite number, got {self.relative_action_scale}."
+            )
+        if dims and not self.use_state:
+            raise ValueError(
+                f"--relative-action-dims {self.relative_action_dims} tokenizes actions relative to the state, "
+                "which --no-use-state removes; keep the state or drop --relative-action-dims."
+            )
         if self.grad_accum_steps < 1:
             raise ValueError(f"grad_accum_steps must be >= 1, got {self.grad_accum_steps}.")
         if self.batch_size % self.grad_accum_steps:
@@ -308,7 +324,7 @@ def _state_statistics(demos: str) -> dict:
 
 
 def _build_policy(config: TrainSFTConfig, facts: dict):
-    from talker_rl.modules import InContextVLA, make_vision_encoder
+    from talker_rl.modules import InContextVLA, make_vision_encoder, parse_dims
 
     vision = None
     if config.encoder == "conv-spatial-softmax":
@@ -337,6 +353,8 @@ def _build_policy(config: TrainSFTConfig, facts: dict):
         image_patch_size=config.image_patch_size,
         image_grid_size=config.image_grid_size,
         tool_calls=config.call_coef > 0,
+        relative_action_dims=parse_dims(config.relative_action_dims) or None,
+        relative_action_scale=config.relative_action_scale,
     )
 
 
@@ -518,6 +536,7 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
         config.demos,
         chunk_size=config.chunk_size,
         action_tokenizer=policy.action_tokenizer,
+        relative_actions=policy.relative_actions,
         batch_size=config.batch_size,
         generator=sampler,
         captions=config.evidence,
