@@ -8,7 +8,7 @@ __all__ = ["make_env", "available_envs", "check_env_name", "DEFAULT_ENV"]
 #: The env of the quickstart and of every CLI command's default.
 DEFAULT_ENV = "robosuite:Lift"
 
-_FAMILIES = ("robosuite", "g1-tabletop", "metaworld", "testing")
+_FAMILIES = ("robosuite", "g1-tabletop", "g1-tabletop-cartesian", "metaworld", "testing")
 
 
 def available_envs() -> list[str]:
@@ -20,6 +20,7 @@ def available_envs() -> list[str]:
     return (
         [f"robosuite:{task}" for task in ROBOSUITE_TASKS]
         + [f"g1-tabletop:{task}" for task in TABLETOP_TASKS]
+        + [f"g1-tabletop-cartesian:{task}" for task in TABLETOP_TASKS]
         + [f"metaworld:{task}" for task in METAWORLD_TASKS]
         + ["testing:point"]
     )
@@ -88,7 +89,9 @@ def make_env(name: str, **kwargs):
 
     Grounding tasks, whose instruction names one of several look-alike objects:
     ``"g1-tabletop:pick-named"``, ``"g1-tabletop:stack-named"`` (``num_objects=``
-    sets how many) and ``"robosuite:PickPlaceNamed"``.
+    sets how many) and ``"robosuite:PickPlaceNamed"``. ``"g1-tabletop-cartesian:TASK"`` is
+    ``"g1-tabletop:TASK"`` with end-effector steps for actions (``arm_control="cartesian"``:
+    per arm ``[dpos 3, drot 3, gripper]``, 14 dimensions) instead of joint targets.
 
     Raises:
         ValueError: for an unknown family or task (the message suggests the
@@ -103,6 +106,10 @@ def make_env(name: str, **kwargs):
         from talker_rl.envs._tabletop import g1_tabletop
 
         return g1_tabletop(task=task or "pick-place", **kwargs)
+    if family == "g1-tabletop-cartesian":
+        from talker_rl.envs._tabletop import g1_tabletop
+
+        return g1_tabletop(task=task, arm_control="cartesian", **kwargs)
     if family == "metaworld":
         from talker_rl.envs._metaworld import MetaWorldEnv
 

@@ -22,6 +22,15 @@ Two action layouts exist:
   MJCF, in model order, normalised to ``[-1, 1]`` over its ``ctrlrange``, then
   one gripper channel per added gripper. The robot's actuators and joints are
   left as they are (only a free root joint is removed).
+
+In the arms layout, ``arm_control="cartesian"`` replaces each arm's joint
+targets by an end-effector step, as robosuite's delta operational-space
+controller: per arm ``[dpos 3, drot 3, gripper]`` in ``[-1, 1]``, the grip
+site's move in the world frame (``dpos * cartesian_step`` m) and its rotation
+(axis-angle ``drot * rotation_step`` rad, world frame), from the site's current
+pose; damped-least-squares IK (:class:`~talker_rl.envs.experts.DampedLeastSquaresIK`,
+warm-started at the current joints) turns the target pose into the joint servo
+targets. A zero step holds the pose. For the G1: ``[left 7, right 7]`` = 14.
 """
 
 from __future__ import annotations
@@ -49,7 +58,11 @@ __all__ = [
     "TABLETOP_TASKS",
     "TABLETOP_CAMERAS",
     "G1_ARM_JOINTS",
+    "ARM_CONTROLS",
 ]
+
+#: The action spaces of the arms layout: joint targets, or end-effector steps through IK.
+ARM_CONTROLS: tuple[str, ...] = ("joint", "cartesian")
 
 #: Tasks: name -> instruction template (``{object}``, ``{receptacle}``).
 TABLETOP_TASKS: dict[str, str] = {
@@ -201,9 +214,13 @@ class _Arm:
     finger_geoms: frozenset = frozenset()
     #: Body ids of the gripper subtree (wrist links, palm, fingers).
     gripper_bodies: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-    #: Slice of this arm's joint channels / gripper channel in the action.
+    #: Slice of this arm's joint channels / gripper channel in the action
+    #: (with ``arm_control="cartesian"``: in the joint targets the IK writes).
     joint_slice: slice = field(default_factory=lambda: slice(0, 0))
     gripper_index: int | None = None
+    #: With ``arm_control="cartesian"``: this arm's ``[dpos, drot]`` channels and gripper channel in the action.
+    cartesian_slice: slice = field(default_factory=lambda: slice(0, 0))
+    cartesian_gripper_index: int | None = None
 
 
 class MJCFTabletopEnv(MujocoTaskEnv):
@@ -312,6 +329,13 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             camera; default: 0.45 m above the table, 0.13 m behind the
             workspace, looking at the workspace centre.
         control_freq (float): env steps per second.
+        arm_control (str): arms layout only: ``"joint"`` (default: joint
+            targets) or ``"cartesian"`` (end-effector steps, see the module
+            docstring).
+        cartesian_step (float): metres of grip-site motion per unit of
+            ``dpos`` (``arm_control="cartesian"``). Default 0.05.
+        rotation_step (float): radians of grip-site rotation per unit of
+            ``drot`` (``arm_control="cartesian"``). Default 0.5.
         image_size, render, depth, segmentation, render_preset, shadows, max_episode_steps,
         terminate_on_success, device: see :class:`~talker_rl.envs.MujocoTaskEnv`.
 
@@ -320,7 +344,9 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         ValueError: for an unknown ``task`` or ``camera`` (listing the
             available ones), a ``num_objects`` the task does not take or the
             workspace cannot hold, an eef site, joint or body missing from the MJCF
-            (listing those it has), or inconsistent per-arm arguments.
+            (listing those it has), inconsistent per-arm arguments, an unknown
+            ``arm_control``, ``arm_control="cartesian"`` without ``arm_joints``, or
+            a ``cartesian_step`` / ``rotation_step`` that is not positive.
 
     Example:
         >>> from talker_rl.envs import g1_tabletop
@@ -359,6 +385,9 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         ),
         head_camera: tuple[Sequence[float], Sequence[float]] | None = None,
         control_freq: float = 20.0,
+        arm_control: str = "joint",
+        cartesian_step: float = 0.05,
+        rotation_step: float = 0.5,
         image_size: int | tuple[int, int] = 128,
         render: bool = True,
         depth: bool = True,
@@ -402,6 +431,20 @@ class MJCFTabletopEnv(MujocoTaskEnv):
             raise ValueError(f"Unknown camera {camera!r}{hint}. Available: {available_cameras}.")
         if float(control_freq) <= 0:
             raise ValueError(f"control_freq must be > 0, got {control_freq}.")
+        if arm_control not in ARM_CONTROLS:
+            raise ValueError(f"Unknown arm_control {arm_control!r}. Available: {list(ARM_CONTROLS)}.")
+        if arm_control == "cartesian" and arm_joints is None:
+            raise ValueError(
+                "arm_control='cartesian' drives the arm joints through IK: pass arm_joints (the arms layout), "
+                "or use arm_control='joint' with the generic layout."
+            )
+        if not (float(cartesian_step) > 0 and float(rotation_step) > 0):
+            raise ValueError(
+                f"cartesian_step and rotation_step must be > 0, got {cartesian_step} and {rotation_step}."
+            )
+        self.arm_control = arm_control
+        self.cartesian_step = float(cartesian_step)
+        self.rotation_step = float(rotation_step)
         default_count, min_count = _TASK_NUM_OBJECTS[task]
         if num_objects is None:
             num_objects = default_count
@@ -526,6 +569,8 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         self._index_grippers()
         if self.layout == "arms":
             action_dim = self._index_arm_layout(arm_joints, init_qpos or {})
+            if self.arm_control == "cartesian":
+                action_dim = self._index_cartesian_layout()
         else:
             action_dim = self._index_generic_layout(init_qpos or {})
         self._grip_cmd = np.full(num_arms, -1.0)
@@ -809,6 +854,56 @@ class MJCFTabletopEnv(MujocoTaskEnv):
                 offset += 1
         return offset
 
+    def _index_cartesian_layout(self) -> int:
+        """Per arm ``[dpos 3, drot 3(, gripper)]`` channels; the IK solver of each arm."""
+        from talker_rl.envs.experts._tabletop import DampedLeastSquaresIK
+
+        offset = 0
+        self._joint_action_dim = max(
+            max(arm.joint_slice.stop, -1 if arm.gripper_index is None else arm.gripper_index + 1) for arm in self.arms
+        )
+        self._iks = []
+        for arm in self.arms:
+            arm.cartesian_slice = slice(offset, offset + 6)
+            offset += 6
+            if arm.gripper is not None:
+                arm.cartesian_gripper_index = offset
+                offset += 1
+            self._iks.append(
+                DampedLeastSquaresIK(
+                    self.mj_model, arm.site_id, arm.qpos_adr, arm.dof_adr, arm.low, arm.high,
+                    rest=self.initial_qpos[arm.qpos_adr],
+                )
+            )
+        return offset
+
+    def joint_action(self, action: np.ndarray) -> np.ndarray:
+        """The joint-layout action (normalised joint targets, grippers) of a Cartesian one.
+
+        Per arm: the target pose is the grip site's current pose moved by
+        ``dpos * cartesian_step`` and rotated by ``drot * rotation_step``
+        (world frame); IK from the current joints gives the joint targets.
+        The identity with ``arm_control="joint"``.
+        """
+        if self.arm_control != "cartesian":
+            return np.asarray(action, dtype=np.float64)
+        import mujoco
+
+        data = self.mj_data
+        out = np.zeros(self._joint_action_dim)
+        for arm, ik in zip(self.arms, self._iks):
+            step = np.clip(np.asarray(action[arm.cartesian_slice], dtype=np.float64), -1.0, 1.0)
+            pos = data.site_xpos[arm.site_id] + step[:3] * self.cartesian_step
+            turn = np.zeros(9)
+            mujoco.mju_quat2Mat(turn, _axis_angle_quat(step[3:] * self.rotation_step))
+            rot = turn.reshape(3, 3) @ data.site_xmat[arm.site_id].reshape(3, 3)
+            q_now = data.qpos[arm.qpos_adr].copy()
+            q = ik.solve(data, pos, rot, q_now)
+            out[arm.joint_slice] = 2.0 * (q - arm.low) / (arm.high - arm.low) - 1.0
+            if arm.gripper_index is not None:
+                out[arm.gripper_index] = float(np.clip(action[arm.cartesian_gripper_index], -1.0, 1.0))
+        return out
+
     def _index_generic_layout(self, init_qpos) -> int:
         import mujoco
 
@@ -1055,6 +1150,7 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         import mujoco
 
         model, data = self.mj_model, self.mj_data
+        action = self.joint_action(action)
         if self.layout == "arms":
             for arm in self.arms:
                 a = action[arm.joint_slice]
@@ -1165,6 +1261,15 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         bottom = pos[2] - self.object_half_height(0)
         resting = abs(bottom - tray["floor_z"]) < 0.015
         return inside and resting and not self.fingers_touch(0)
+
+
+def _axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
+    """The unit quaternion ``[w, x, y, z]`` of a rotation vector (axis * angle)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    axis = rotvec / angle
+    return np.array([np.cos(angle / 2), *(np.sin(angle / 2) * axis)])
 
 
 def g1_tabletop(**kwargs) -> MJCFTabletopEnv:

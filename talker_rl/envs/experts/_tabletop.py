@@ -335,6 +335,29 @@ class G1TabletopExpert(ScriptedExpert):
             self._phase += 1
             self._phase_steps = 0
 
+    def _cartesian_action(self) -> torch.Tensor:
+        """The end-effector step toward the command point and rotation (``arm_control="cartesian"``)."""
+        import mujoco
+
+        env, data, k = self.env, self.env.mj_data, self._arm
+        arm = env.arms[k]
+        action = np.zeros(env.action_spec.shape, dtype=np.float64)
+        action[arm.cartesian_slice.start : arm.cartesian_slice.start + 3] = (
+            self._cmd - data.site_xpos[arm.site_id]
+        ) / env.cartesian_step
+        turn = self._rot @ data.site_xmat[arm.site_id].reshape(3, 3).T
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.ascontiguousarray(turn).ravel())
+        if quat[0] < 0:  # the shorter way round
+            quat = -quat
+        sine = float(np.linalg.norm(quat[1:]))
+        rotvec = 2.0 * np.arctan2(sine, quat[0]) * quat[1:] / sine if sine > 1e-12 else np.zeros(3)
+        action[arm.cartesian_slice.start + 3 : arm.cartesian_slice.stop] = rotvec / env.rotation_step
+        for i, other in enumerate(env.arms):
+            if other.cartesian_gripper_index is not None:
+                action[other.cartesian_gripper_index] = self._grip if i == k else -1.0
+        return torch.as_tensor(np.clip(action, -1.0, 1.0), dtype=torch.float32)
+
     def act(self, tensordict: TensorDictBase) -> torch.Tensor:
         env = self.env
         data = env.mj_data
@@ -346,6 +369,13 @@ class G1TabletopExpert(ScriptedExpert):
         self._cmd = self._cmd + delta
         self._grip = grip
         k = self._arm
+        if getattr(env, "arm_control", "joint") == "cartesian":
+            eef = env._sim_eef_pos()[k]
+            reached = dist <= self.speed and float(np.linalg.norm(eef - target)) < 0.012
+            action = self._cartesian_action()
+            self._phase_steps += 1
+            self._advance(reached)
+            return action
         ik = self._iks[k]
         q = ik.solve(data, self._cmd, self._rot, self._q[k])
         residual = ik.residual
