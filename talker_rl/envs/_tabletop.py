@@ -28,7 +28,7 @@ targets by an end-effector step, as robosuite's delta operational-space
 controller: per arm ``[dpos 3, drot 3, gripper]`` in ``[-1, 1]``, the grip
 site's move in the world frame (``dpos * cartesian_step`` m) and its rotation
 (axis-angle ``drot * rotation_step`` rad, world frame), from the site's current
-pose; damped-least-squares IK (:class:`~talker_rl.envs.experts.DampedLeastSquaresIK`,
+pose; damped-least-squares IK (the G1 expert's ``DampedLeastSquaresIK``,
 warm-started at the current joints) turns the target pose into the joint servo
 targets. A zero step holds the pose. For the G1: ``[left 7, right 7]`` = 14.
 """
@@ -1274,6 +1274,10 @@ def _axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
 
 def g1_tabletop(**kwargs) -> MJCFTabletopEnv:
     """The Unitree G1 (``robosuite-models``) at the table: head camera, 16-dim actions.
+
+    With ``arm_control="cartesian"`` (env names ``"g1-tabletop-cartesian:TASK"``) the
+    action is 14-dim instead: per arm ``[dpos 3, drot 3, gripper]``, end-effector steps
+    through IK (see the module docstring).
 
     Action ``[left arm 7, left gripper, right arm 7, right gripper]``: joint
     targets normalised over the joint ranges (:data:`G1_ARM_JOINTS`: shoulder

@@ -1062,7 +1062,7 @@ class InContextVLA(VLAWrapperBase):
             and out.get(chunk_key, None) is not None
         ):
             out.set(chunk_key, self.decode_local_mean(decode_logits.detach()))
-        if self.relative_actions is not None and not teacher_forced and self.output_mode != "tokens":
+        if self.relative_actions is not None and not teacher_forced and out.get(chunk_key, None) is not None:
             # the bins encode the step from the decision's state: the env gets absolute targets
             out.set(chunk_key, self.absolute_chunk(out.get(chunk_key), tensordict))
         if self._selected_text_logits is not None:

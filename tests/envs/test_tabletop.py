@@ -459,3 +459,89 @@ def test_presets_picture_the_same_scene(env):
     env.set_seed(2)
     env.reset()
     assert_presets_agree(env)
+
+
+# -- Cartesian arm control ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cartesian():
+    env = make_g1(render=False, arm_control="cartesian", init_noise=0.0)
+    yield env
+    env.close()
+
+
+def _site_pose(env, arm):
+    data = env.mj_data
+    return data.site_xpos[arm.site_id].copy(), data.site_xmat[arm.site_id].reshape(3, 3).copy()
+
+
+def test_cartesian_layout(cartesian):
+    assert cartesian.action_spec.shape == (14,)
+    assert [a.cartesian_slice for a in cartesian.arms] == [slice(0, 6), slice(7, 13)]
+    assert [a.cartesian_gripper_index for a in cartesian.arms] == [6, 13]
+    check_env_specs(cartesian)
+
+
+def test_cartesian_zero_step_holds_and_a_step_moves_the_site(cartesian):
+    cartesian.set_seed(0)
+    cartesian.reset()
+    right = cartesian.arms[1]
+    hold = torch.zeros(14)
+    hold[[6, 13]] = -1.0  # grippers open
+    td = cartesian.reset()
+    start, start_rot = _site_pose(cartesian, right)
+    left_start, _ = _site_pose(cartesian, cartesian.arms[0])
+    for _ in range(10):
+        td = cartesian.step(td.set("action", hold))["next"]
+    held, held_rot = _site_pose(cartesian, right)
+    assert np.linalg.norm(held - start) < 0.005  # a zero step holds the pose (within 5 mm over 10 steps)
+    assert np.abs(held_rot - start_rot).max() < 0.05
+    # +x at half scale for 6 steps: the right grip site moves forward (+x, toward the table) by ~6 x 2.5 cm
+    step = hold.clone()
+    step[7] = 0.5
+    for _ in range(6):
+        td = cartesian.step(td.set("action", step))["next"]
+    moved, _ = _site_pose(cartesian, right)
+    travel = moved - held
+    assert travel[0] > 0.05 and abs(travel[1]) < 0.3 * travel[0] and abs(travel[2]) < 0.3 * travel[0], travel
+    left_now, _ = _site_pose(cartesian, cartesian.arms[0])
+    assert np.linalg.norm(left_now - left_start) < 0.01  # the left arm held
+    # a yaw step about world z turns the site's closing axis (its y column) about z, the sign of the command
+    before = _site_pose(cartesian, right)[1][:, 1]
+    turn = hold.clone()
+    turn[12] = 0.3  # 0.15 rad per step about world z
+    for _ in range(4):
+        td = cartesian.step(td.set("action", turn))["next"]
+    after = _site_pose(cartesian, right)[1][:, 1]
+    angle = np.arctan2(after[1], after[0]) - np.arctan2(before[1], before[0])
+    assert 0.2 < (angle + np.pi) % (2 * np.pi) - np.pi < 0.9, angle
+
+
+def test_joint_action_is_the_identity_for_joint_control(env):
+    action = np.linspace(-1, 1, 16)
+    assert np.array_equal(env.joint_action(action), action)
+
+
+def test_cartesian_expert_succeeds(cartesian):
+    expert = G1TabletopExpert(cartesian)
+    for seed in range(3):
+        cartesian.set_seed(200 + seed)
+        rollout = cartesian.rollout(cartesian.max_episode_steps, policy=expert, break_when_any_done=True)
+        assert rollout["next", schema.SUCCESS_KEY][-1].item(), f"seed {200 + seed} failed"
+        assert rollout["action"].shape[-1] == 14 and rollout["action"].abs().max() <= 1.0
+
+
+def test_cartesian_registry_name():
+    env = make_env("g1-tabletop-cartesian:pick-named", render=False)
+    try:
+        assert env.arm_control == "cartesian" and env.action_spec.shape == (14,) and env.task == "pick-named"
+    finally:
+        env.close()
+
+
+def test_cartesian_bad_arguments(tiny_mjcf):
+    with pytest.raises(ValueError, match="Unknown arm_control 'ik'"):
+        make_g1(render=False, arm_control="ik")
+    with pytest.raises(ValueError, match="cartesian_step and rotation_step must be > 0"):
+        make_g1(render=False, arm_control="cartesian", cartesian_step=0.0)
+    with pytest.raises(ValueError, match="pass arm_joints"):
+        MJCFTabletopEnv(tiny_mjcf, eef_sites=["tip"], arm_control="cartesian", render=False)
