@@ -894,8 +894,12 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         for arm, ik in zip(self.arms, self._iks):
             step = np.clip(np.asarray(action[arm.cartesian_slice], dtype=np.float64), -1.0, 1.0)
             pos = data.site_xpos[arm.site_id] + step[:3] * self.cartesian_step
+            angle = float(np.linalg.norm(step[3:]))
+            quat = np.array([1.0, 0.0, 0.0, 0.0])
+            if angle > 0:
+                mujoco.mju_axisAngle2Quat(quat, step[3:] / angle, angle * self.rotation_step)
             turn = np.zeros(9)
-            mujoco.mju_quat2Mat(turn, _axis_angle_quat(step[3:] * self.rotation_step))
+            mujoco.mju_quat2Mat(turn, quat)
             rot = turn.reshape(3, 3) @ data.site_xmat[arm.site_id].reshape(3, 3)
             q_now = data.qpos[arm.qpos_adr].copy()
             q = ik.solve(data, pos, rot, q_now)
@@ -1261,15 +1265,6 @@ class MJCFTabletopEnv(MujocoTaskEnv):
         bottom = pos[2] - self.object_half_height(0)
         resting = abs(bottom - tray["floor_z"]) < 0.015
         return inside and resting and not self.fingers_touch(0)
-
-
-def _axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
-    """The unit quaternion ``[w, x, y, z]`` of a rotation vector (axis * angle)."""
-    angle = float(np.linalg.norm(rotvec))
-    if angle < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    axis = rotvec / angle
-    return np.array([np.cos(angle / 2), *(np.sin(angle / 2) * axis)])
 
 
 def g1_tabletop(**kwargs) -> MJCFTabletopEnv:

@@ -259,3 +259,15 @@ def test_train_sft_learns_absolute_targets_as_steps(target_demos, tmp_path):
 def test_train_sft_bad_options(demos, kwargs, match):
     with pytest.raises(ValueError, match=match):
         TrainSFTConfig(demos=str(demos), **kwargs)
+
+
+def test_sft_relative_actions_need_the_state(demos, tmp_path):
+    writer = DemoWriter(tmp_path / "stateless", env_name="testing:point", seed=0)
+    for record in read_manifest(demos)["episodes"]:
+        episode = load_episode(demos, record["index"]).clone()
+        writer.write_episode(record["index"], episode.exclude("episode", schema.STATE_KEY, ("next", *schema.STATE_KEY)))
+    writer.consolidate()
+    tokenizer = UniformActionTokenizer(256, low=-1.0, high=1.0, action_dim=4)
+    with pytest.raises(ValueError, match="store no \\('observation', 'state'\\)"):
+        make_sft_buffer(tmp_path / "stateless", chunk_size=4, action_tokenizer=tokenizer, batch_size=4,
+                        captions="none", relative_actions=RelativeActionChunk([0]))

@@ -350,8 +350,8 @@ class G1TabletopExpert(ScriptedExpert):
         mujoco.mju_mat2Quat(quat, np.ascontiguousarray(turn).ravel())
         if quat[0] < 0:  # the shorter way round
             quat = -quat
-        sine = float(np.linalg.norm(quat[1:]))
-        rotvec = 2.0 * np.arctan2(sine, quat[0]) * quat[1:] / sine if sine > 1e-12 else np.zeros(3)
+        rotvec = np.zeros(3)
+        mujoco.mju_quat2Vel(rotvec, quat, 1.0)  # axis * angle
         action[arm.cartesian_slice.start + 3 : arm.cartesian_slice.stop] = rotvec / env.rotation_step
         for i, other in enumerate(env.arms):
             if other.cartesian_gripper_index is not None:
