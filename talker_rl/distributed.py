@@ -217,7 +217,8 @@ def token_counts(loss_fn, batch) -> dict[str, torch.Tensor]:
     Read from the data alone (before any forward), with the loss's keys:
     ``loss_action`` counts the unpadded action tokens and the separators,
     ``loss_text`` the evidence tokens (text schemes), ``loss_call`` one per
-    sample. They equal the loss's ``num_action_tokens`` / ``num_text_tokens``.
+    sample, ``loss_target`` the rows with a finite target pixel. They equal the
+    loss's ``num_action_tokens`` / ``num_text_tokens`` / ``num_target_rows``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -247,6 +248,9 @@ def token_counts(loss_fn, batch) -> dict[str, torch.Tensor]:
             counts["loss_text"] = (mask & (segments == SEGMENT_EVIDENCE)).sum()
     if getattr(loss_fn, "call_coef", 0.0) > 0:
         counts["loss_call"] = torch.tensor(target.shape[:-2].numel())
+    if getattr(loss_fn, "target_coef", 0.0) > 0:  # the rows with a finite target pixel
+        pixels = batch.get(keys.target_pixels)[..., loss_fn.target_slot, :]
+        counts["loss_target"] = torch.isfinite(pixels).all(-1).sum()
     return {k: v.detach().cpu().long() for k, v in counts.items()}
 
 

@@ -113,6 +113,7 @@ __all__ = [
     "GENERATED_CAPTION_KEY",
     # GRPO stage
     "ACTION_LOGITS_KEY",
+    "TARGET_UV_KEY",
     "ACTION_LOG_PROBS_KEY",
     "REF_LOG_PROBS_KEY",
     "GENERATED_TOKEN_MASK_KEY",
@@ -375,6 +376,10 @@ EXECUTED_ACTION_KEY: NestedKey = "executed_action"
 #: Action-token logits a token policy writes, float ``[H, A, V]`` (torchrl's
 #: ``VLAWrapperBase`` convention); any policy read by the losses writes them here.
 ACTION_LOGITS_KEY: NestedKey = (VLA_ACTION_KEY, "logits")
+#: The policy's estimate of the named object's pixel (auxiliary target head,
+#: ``InContextVLA(target_head=True)``), float ``[2]``: ``(u, v)`` normalised to
+#: ``[-1, 1]`` over the image's width and height (``2 * u / W - 1``).
+TARGET_UV_KEY: NestedKey = (VLA_ACTION_KEY, "target_uv")
 #: Per-token log-probs of the sampled action tokens under the behaviour
 #: policy, float ``[H, A]`` (written at sampling time, torchrl's convention).
 ACTION_LOG_PROBS_KEY: NestedKey = (VLA_ACTION_KEY, "log_probs")

@@ -289,6 +289,17 @@ class InContextVLA(VLAWrapperBase):
             ``relative_actions=policy.relative_actions``. Defaults to None
             (absolute actions; checkpoints written before the option load so).
         relative_action_scale (float): state units per relative unit. Defaults to 0.25.
+        target_head (bool): add an auxiliary head that estimates the named
+            object's pixel from the action positions' final hidden states
+            (their mean, through a linear layer) and write it at
+            ``("vla_action", "target_uv")`` ``[*B, 2]``, normalised to
+            ``[-1, 1]`` (:data:`~talker_rl.schema.TARGET_UV_KEY`), in the
+            teacher-forced pass and in acting passes that read their evidence
+            (not while Gen-CoT writes it). Trained by
+            :class:`~talker_rl.objectives.MaskedBCLoss` with ``target_coef > 0``
+            on the demos' evidence: the action queries are made to locate the
+            object the instruction names. Defaults to False (checkpoints
+            written before the option load with it off).
 
     Raises:
         ValueError: on inconsistent sizes (action bounds or tokenizer vs
@@ -328,6 +339,7 @@ class InContextVLA(VLAWrapperBase):
         selected_text_logits: NestedKey = schema.SELECTED_TEXT_LOGITS_KEY
         tool_call_logits: NestedKey = schema.TOOL_CALL_LOGITS_KEY
         tool_call: NestedKey = schema.TOOL_CALL_KEY
+        target_uv: NestedKey = schema.TARGET_UV_KEY
         tool_call_log_prob: NestedKey = schema.TOOL_CALL_LOG_PROB_KEY
 
     #: the teacher-forced pass reads ``text_logits_positions`` (see the module docstring): losses may ask for
@@ -374,6 +386,7 @@ class InContextVLA(VLAWrapperBase):
         tool_calls: bool = False,
         relative_action_dims: Sequence[int] | None = None,
         relative_action_scale: float = 0.25,
+        target_head: bool = False,
     ) -> None:
         from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -510,6 +523,9 @@ class InContextVLA(VLAWrapperBase):
         self._call_logits: torch.Tensor | None = None
         self._want_call = False  # inside forward / log_prob: keep the call logits of the pass
         self.relative_actions = self._make_relative_actions(relative_action_dims, relative_action_scale, state_key)
+        # built after every other module: without the option the random init is exactly the one before it existed
+        self.target_head = nn.Linear(width, 2) if target_head else None
+        self._target_uv: torch.Tensor | None = None
         self._update_keys()
 
     def _make_relative_actions(self, dims, scale, state_key) -> RelativeActionChunk | None:
@@ -587,6 +603,8 @@ class InContextVLA(VLAWrapperBase):
         if getattr(self, "tool_calls", False):
             keys = self._tensor_keys
             self.out_keys = [*self.out_keys, keys.tool_call_logits, keys.tool_call, keys.tool_call_log_prob]
+        if getattr(self, "target_head", None) is not None:
+            self.out_keys = [*self.out_keys, self._tensor_keys.target_uv]
 
     @property
     def num_action_tokens(self) -> int:
@@ -838,6 +856,21 @@ class InContextVLA(VLAWrapperBase):
         rows = torch.arange(hidden.shape[0], device=hidden.device)
         return self.call_head(hidden[rows, last.to(hidden.device)])
 
+    def target_uv(self, action_hidden: torch.Tensor) -> torch.Tensor:
+        """The target head on the action positions' hidden states: ``[B, H * A, D] -> [B, 2]`` (normalised pixel).
+
+        Raises:
+            RuntimeError: when the policy was built without ``target_head=True``.
+        """
+        if self.target_head is None:
+            raise RuntimeError("this policy has no target head: build it with InContextVLA(..., target_head=True).")
+        return self.target_head(action_hidden.mean(-2))
+
+    def _keep_target_uv(self, hidden: torch.Tensor, batch_shape) -> None:
+        """Stash the target head's estimate of a pass inside :meth:`forward` (written with its outputs)."""
+        if self.target_head is not None and self._in_forward:
+            self._target_uv = self.target_uv(hidden[:, -self.num_action_tokens :]).reshape(*batch_shape, 2)
+
     def _teacher_forced_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
         keys = self._tensor_keys
         hint = "Build the prompts with PromptTransform(policy.prompt_builder, scheme=...) (train-sft does it on the buffer)"
@@ -877,6 +910,7 @@ class InContextVLA(VLAWrapperBase):
         if self.call_head is not None and self._want_call:
             self._call_logits = self.call_logits(outputs.get("hidden"), segments.reshape(-1, length).to(images.device))
             self._call_logits = self._call_logits.reshape(*batch_shape, 2)
+        self._keep_target_uv(hidden, batch_shape)
         return outputs.get("action_logits").reshape(*batch_shape, self.chunk_size, self.action_dim, -1)
 
     def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -910,6 +944,7 @@ class InContextVLA(VLAWrapperBase):
         hidden = self._run(embeds, mask, self._positions(mask))
         if self.call_head is not None and self._want_call:
             self._call_logits = self.call_logits(hidden, segments).reshape(*batch_shape, 2)
+        self._keep_target_uv(hidden, batch_shape)
         logits = self.token_head(hidden[:, -self.num_action_tokens :])
         logits = logits.reshape(*batch_shape, self.chunk_size, self.action_dim, -1)
         if self._in_forward:
@@ -1037,6 +1072,7 @@ class InContextVLA(VLAWrapperBase):
         self._selected_text_logits = None
         self._decode_logits = None
         self._call_logits = None
+        self._target_uv = None
         self._want_call = True
         self._in_forward = True
         self._teacher_forced = bool(logits_only or self.logits_only)
@@ -1045,14 +1081,18 @@ class InContextVLA(VLAWrapperBase):
             out = super().forward(tensordict, logits_only=logits_only, **kwargs)
             decode_logits = self._decode_logits
             call_logits = self._call_logits
+            target_uv = self._target_uv
         finally:
             self._in_forward = False
             self._want_call = False
             self._teacher_forced = False
             self._decode_logits = None
             self._call_logits = None
+            self._target_uv = None
         if call_logits is not None:
             self._write_call(out, call_logits, sample=not teacher_forced)
+        if target_uv is not None:
+            out.set(self._tensor_keys.target_uv, target_uv)
         chunk_key = self._tensor_keys.action_chunk
         if (
             self.action_decode == "local-mean"
@@ -1141,6 +1181,7 @@ class InContextVLA(VLAWrapperBase):
             "tool_calls": self.tool_calls,
             "relative_action_dims": self.relative_action_dims,
             "relative_action_scale": self.relative_action_scale,
+            "target_head": self.target_head is not None,
             "keys": {
                 "image_key": _key_json(keys.image),
                 "state_key": _key_json(keys.state),
@@ -1252,6 +1293,7 @@ class InContextVLA(VLAWrapperBase):
             "tool_calls": config.get("tool_calls", False),
             "relative_action_dims": config.get("relative_action_dims"),
             "relative_action_scale": config.get("relative_action_scale") or 0.25,
+            "target_head": config.get("target_head", False),
             **{name: _key_from_json(value) for name, value in config["keys"].items()},
         }
         kwargs.update(overrides)

@@ -48,6 +48,19 @@ Terms, per sample ``b`` (``nll`` = negative log-likelihood):
   positions before the evidence segment: the caption of the keyframe rows is
   in the prompt, but the call logit never sees it).
 
+* ``loss_target`` (``target_coef > 0`` only): an auxiliary regression of the
+  named object's pixel. The actor writes its estimate ``target_uv`` ``[*B, 2]``
+  normalised to ``[-1, 1]`` (``InContextVLA(..., target_head=True)``); the
+  target is the demos' evidence for object slot ``target_slot`` (0: the object
+  the instruction names) at ``target_pixels`` ``[*B, K, 2]`` in pixels,
+  normalised by the width and height of the image at ``target_image``
+  (``2 * u / W - 1``). Per sample: the Huber loss (``beta = 0.05``, about 2 px
+  at 84 px) summed over the two coordinates, times ``target_coef``; rows whose
+  target is not finite (the tools abstained, an empty slot) are left out
+  (``group_mean``: the mean over the rows that have one). For a policy that
+  must reach the named object, it is a direct signal to locate it, where the
+  action tokens' loss gives only an indirect one.
+
 ``normalization`` says how the token terms of a group are combined:
 
 * ``"group_mean"`` (default): the mean over the supervised tokens of the
@@ -78,6 +91,9 @@ Diagnostics (detached scalars over the batch, never losses):
 * ``num_action_tokens``: supervised action tokens plus separators.
 * ``num_text_tokens``: supervised evidence tokens (0 under scheme (c)).
 * ``call_accuracy`` (``call_coef > 0`` only): fraction of samples whose argmax call decision is the target.
+* ``target_pixel_error`` (``target_coef > 0`` only): mean distance in pixels between the estimated and the
+  evidence's target pixel, over the rows that have one.
+* ``num_target_rows`` (``target_coef > 0`` only): rows with a finite target.
 """
 from __future__ import annotations
 
@@ -99,6 +115,7 @@ Scheme = Literal["inject-action-only", "inject-supervise-text", "generate"]
 __all__ = ["MaskedBCLoss"]
 
 _REDUCTIONS = ("none", "mean", "sum")
+_TARGET_BETA = 0.05  # Huber threshold of loss_target, in normalised units (about 2 px at 84 px)
 _NORMALIZATIONS = ("group_mean", "sum")
 
 
@@ -134,6 +151,10 @@ class MaskedBCLoss(LossModule):
             action targets (0, the default: one-hot; see the module docstring).
         call_coef (float): weight of ``loss_call``, the call-token term (0,
             the default: not computed, nothing about calls is read).
+        target_coef (float): weight of ``loss_target``, the target-pixel term
+            (0, the default: not computed, nothing about targets is read).
+        target_slot (int): the object slot of ``target_pixels`` to regress.
+            Defaults to 0 (the named object).
         select_text_positions (bool): ask an actor that declares
             ``reads_text_logits_positions`` for the text logits at the
             supervised positions only (the module docstring). Default True;
@@ -141,7 +162,8 @@ class MaskedBCLoss(LossModule):
 
     Raises:
         ValueError: on an unknown scheme, reduction or normalization, a
-            negative ``text_coef``, ``label_sigma`` or ``call_coef``, or
+            negative ``text_coef``, ``label_sigma``, ``call_coef`` or
+            ``target_coef``, a negative ``target_slot``, or
             ``use_text_logits=False`` with a text scheme.
 
     Examples:
@@ -177,6 +199,15 @@ class MaskedBCLoss(LossModule):
         >>> out = MaskedBCLoss(caller, scheme="inject-supervise-text", call_coef=0.5)(td)
         >>> sorted(k for k in out.keys() if k.startswith("loss_")), out["loss_call"].shape
         (['loss_action', 'loss_call', 'loss_text'], torch.Size([]))
+
+        Locating the named object (a policy with a target head; the evidence's pixels are the targets):
+
+        >>> locator = InContextVLA(action_dim=2, chunk_size=2, hidden_size=32, num_layers=1, num_heads=2,
+        ...                        image_patch_size=4, image_grid_size=2, target_head=True)
+        >>> td["evidence", "objects", "uv"] = torch.tensor([[[4.0, 12.0]], [[float("nan"), float("nan")]]])
+        >>> out = MaskedBCLoss(locator, scheme="inject-supervise-text", target_coef=1.0)(td)
+        >>> int(out["num_target_rows"]), out["loss_target"].shape  # the second row's tools abstained
+        (1, torch.Size([]))
     """
 
     @dataclass
@@ -198,6 +229,12 @@ class MaskedBCLoss(LossModule):
                 (read only with ``call_coef > 0``). Defaults to ``("evidence", "keyframe")``.
             call_logits: written by the actor, ``[*B, 2]`` (read only with
                 ``call_coef > 0``). Defaults to ``("tool_call", "logits")``.
+            target_pixels: the evidence's object pixels, float ``[*B, K, 2]``
+                (read only with ``target_coef > 0``). Defaults to ``("evidence", "objects", "uv")``.
+            target_image: the image whose width and height normalise them,
+                ``[*B, C, H, W]`` (its shape only). Defaults to ``("observation", "image")``.
+            target_uv: written by the actor, ``[*B, 2]`` in ``[-1, 1]``.
+                Defaults to ``("vla_action", "target_uv")``.
         """
 
         action_target: NestedKey = schema.ACTION_TOKENS_KEY
@@ -211,6 +248,9 @@ class MaskedBCLoss(LossModule):
         segment_ids: NestedKey = schema.SEGMENT_IDS_KEY
         call_target: NestedKey = schema.KEYFRAME_KEY
         call_logits: NestedKey = schema.TOOL_CALL_LOGITS_KEY
+        target_pixels: NestedKey = schema.OBJECTS_UV_KEY
+        target_image: NestedKey = schema.IMAGE_KEY
+        target_uv: NestedKey = schema.TARGET_UV_KEY
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -225,6 +265,9 @@ class MaskedBCLoss(LossModule):
         "num_text_tokens",
         "loss_call",
         "call_accuracy",
+        "loss_target",
+        "target_pixel_error",
+        "num_target_rows",
     ]
     actor_network: TensorDictModule
     actor_network_params: TensorDictParams
@@ -241,6 +284,8 @@ class MaskedBCLoss(LossModule):
         use_text_logits: bool = True,
         label_sigma: float = 0.0,
         call_coef: float = 0.0,
+        target_coef: float = 0.0,
+        target_slot: int = 0,
         select_text_positions: bool = True,
     ) -> None:
         super().__init__()
@@ -264,6 +309,12 @@ class MaskedBCLoss(LossModule):
         if not float(call_coef) >= 0:
             raise ValueError(f"call_coef must be >= 0 (0: no call-token term), got {call_coef}.")
         self.call_coef = float(call_coef)
+        if not float(target_coef) >= 0:
+            raise ValueError(f"target_coef must be >= 0 (0: no target-pixel term), got {target_coef}.")
+        self.target_coef = float(target_coef)
+        if isinstance(target_slot, bool) or not isinstance(target_slot, int) or target_slot < 0:
+            raise ValueError(f"target_slot must be an object slot index >= 0 (0: the named object), got {target_slot!r}.")
+        self.target_slot = target_slot
         self.use_text_logits = bool(use_text_logits)
         self.text_coef = float(text_coef)
         self.reduction = reduction
@@ -290,6 +341,8 @@ class MaskedBCLoss(LossModule):
             read += [keys.labels, keys.label_mask, keys.segment_ids]
         if self.call_coef > 0:
             read.append(keys.call_target)
+        if self.target_coef > 0:
+            read += [keys.target_pixels, keys.target_image]
         return list(dict.fromkeys(read))
 
     # -- helpers (shape checks only: no data-dependent branch) -------------------------------
@@ -317,6 +370,37 @@ class MaskedBCLoss(LossModule):
         bins = torch.arange(num_bins, device=labels.device, dtype=torch.float32)
         logits = -0.5 * ((bins - labels.unsqueeze(-1).float()) / self.label_sigma) ** 2
         return logits.softmax(-1)
+
+    def _target_uv(self, tensordict: TensorDictBase, batch_shape: tuple) -> tuple:
+        """``(target [*B, 2] in [-1, 1], has_target [*B], half size [2] in pixels)`` of the target slot."""
+        keys = self.tensor_keys
+        pixels = self._get(
+            tensordict, keys.target_pixels, "target_pixels",
+            "Train on annotated demos (`talker-rl data-engine --write-to`): their evidence holds the object pixels "
+            "[*B, K, 2]",
+        )
+        image = self._get(tensordict, keys.target_image, "target_image", "The image [*B, C, H, W] normalises them")
+        if tuple(pixels.shape[: len(batch_shape)]) != batch_shape or pixels.dim() != len(batch_shape) + 2 \
+                or pixels.shape[-1] != 2:
+            raise ValueError(
+                f"{keys.target_pixels!r} (target_pixels) must be shaped [*B, K, 2] with *B = {list(batch_shape)}, "
+                f"got {tuple(pixels.shape)}."
+            )
+        if pixels.shape[-2] <= self.target_slot:
+            raise ValueError(
+                f"target_slot={self.target_slot} but {keys.target_pixels!r} holds {pixels.shape[-2]} object slots; "
+                f"pass a slot in [0, {pixels.shape[-2] - 1}]."
+            )
+        if tuple(image.shape[: len(batch_shape)]) != batch_shape or image.dim() != len(batch_shape) + 3:
+            raise ValueError(
+                f"{keys.target_image!r} (target_image) must be shaped [*B, C, H, W] with *B = {list(batch_shape)}, "
+                f"got {tuple(image.shape)}."
+            )
+        height, width = image.shape[-2:]
+        uv = pixels[..., self.target_slot, :].float()
+        scale = torch.tensor([width / 2.0, height / 2.0], device=uv.device)
+        has_target = torch.isfinite(uv).all(-1)
+        return uv / scale - 1.0, has_target, scale
 
     # -- the loss -----------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -357,6 +441,9 @@ class MaskedBCLoss(LossModule):
                     f"got {tuple(call_target.shape)}."
                 )
             call_target = (call_target.reshape(batch_shape) != 0).long()  # bool or 0/1 -> class 0 (act) / 1 (call)
+        target_uv = None
+        if self.target_coef > 0:
+            target_uv = self._target_uv(tensordict, batch_shape)
         data = tensordict.copy()
         if self.use_text_logits:
             hint = "Build the prompts with PromptTransform(policy.prompt_builder, scheme=...)"
@@ -471,6 +558,29 @@ class MaskedBCLoss(LossModule):
             out["loss_call"] = self.call_coef * self._reduce(call_nll, torch.ones_like(call_target))
             with torch.no_grad():
                 out["call_accuracy"] = (call_logits.argmax(-1) == call_target).float().mean()
+        if target_uv is not None:
+            target_norm, has_target, scale = target_uv
+            estimate = self._get(
+                data, keys.target_uv, "target_uv",
+                f"The actor {type(self.actor_network).__name__} must write its target estimate [*B, 2] in its "
+                "teacher-forced pass (build InContextVLA with target_head=True)",
+            )
+            if tuple(estimate.shape) != (*batch_shape, 2):
+                raise ValueError(
+                    f"the target estimate must be shaped [*B, 2] = {[*batch_shape, 2]}, got {tuple(estimate.shape)}."
+                )
+            estimate = estimate.float()
+            target_norm, has_target, scale = (t.to(estimate.device) for t in (target_norm, has_target, scale))
+            safe = torch.where(has_target.unsqueeze(-1), target_norm, estimate.detach())  # no NaN into the graph
+            huber = torch.nn.functional.smooth_l1_loss(estimate, safe, reduction="none", beta=_TARGET_BETA).sum(-1)
+            huber = torch.where(has_target, huber, torch.zeros_like(huber))
+            out["loss_target"] = self.target_coef * self._reduce(huber, has_target.long())
+            with torch.no_grad():
+                error = ((estimate - safe) * scale).norm(dim=-1)
+                out["target_pixel_error"] = torch.where(has_target, error, torch.zeros_like(error)).sum() / (
+                    has_target.sum().clamp(min=1)
+                )
+                out["num_target_rows"] = has_target.sum().float()
         with torch.no_grad():
             out["action_accuracy"] = action_hits.float() / action_count.sum().clamp(min=1)
             out["action_bin_error"] = bin_error.float() / action_count.sum().clamp(min=1)

@@ -81,6 +81,8 @@ plots them next to the CSV files):
     ``action_bin_error``: mean distance in bins between the argmax and the label of the action tokens.
     ``separator_accuracy``: fraction of separators predicted exactly.
     ``text_accuracy``: fraction of evidence tokens predicted exactly (schemes a/b).
+    ``loss_target``: Huber loss of the target head's pixel estimate, times ``--target-coef`` (``--target-coef`` > 0).
+    ``target_pixel_error``: mean pixel distance of that estimate from the evidence's (``--target-coef`` > 0).
     ``grad_norm``: gradient norm before clipping.
     ``lr``: learning rate of the step (linear warm-up, then cosine decay to 10 %).
 """
@@ -150,6 +152,8 @@ class TrainSFTConfig:
     """weight of loss_text (schemes inject-supervise-text and generate)"""
     call_coef: float = 0.0
     """weight of loss_call: build the policy with a tool-call head and train it to call where the demo step's stored caption is non-empty (the tools ran there; annotated demos, non_keyframe=empty); 0: no call head"""
+    target_coef: float = 0.0
+    """weight of loss_target: build the policy with a target head and train it to locate the object the instruction names (its pixel in every sampled row, from the simulator oracle's detection on the demos' segmentation; any --evidence); 0: no target head"""
     seed: int = 0
     """seed of the initial weights and of the batch sampler"""
     chunk_size: int = 8
@@ -231,6 +235,8 @@ class TrainSFTConfig:
             )
         if not self.call_coef >= 0:
             raise ValueError(f"call_coef must be >= 0 (0: no call head), got {self.call_coef}.")
+        if not self.target_coef >= 0:
+            raise ValueError(f"target_coef must be >= 0 (0: no target head), got {self.target_coef}.")
         if self.call_coef > 0 and (self.evidence != "demos" or self.scheme == "generate"):
             raise ValueError(
                 f"--call-coef {self.call_coef} trains the tool-call head on the demos' captions (call where a "
@@ -310,6 +316,11 @@ def _demo_facts(demos: str) -> dict:
         "action_dim": int(episode.get(schema.ACTION_KEY).shape[-1]),
         "state_dim": None if state is None else int(state.shape[-1]),
         "image_size": [int(image.shape[-2]), int(image.shape[-1])],
+        # what the oracle detector reads to locate the named object (the target head's labels)
+        "oracle_detection": all(
+            episode.get(key, None) is not None
+            for key in (schema.SEGMENTATION_KEY, schema.OBJECT_IDS_KEY, schema.OBJECT_NAMES_KEY)
+        ),
     }
 
 
@@ -355,7 +366,24 @@ def _build_policy(config: TrainSFTConfig, facts: dict):
         tool_calls=config.call_coef > 0,
         relative_action_dims=parse_dims(config.relative_action_dims) or None,
         relative_action_scale=config.relative_action_scale,
+        target_head=config.target_coef > 0,
     )
+
+
+def _target_pixel_transforms(config: TrainSFTConfig) -> list:
+    """The target head's labels (``--target-coef > 0``): each sampled row's named object located alone.
+
+    The evidence transforms in their row mode (replay-buffer samples: each row
+    from its own observation): the instruction's target query, then the
+    segmentation oracle's centroid of that object, ``("evidence", "objects",
+    "uv")`` slot 0; NaN where it is not visible (the loss leaves the row out).
+    """
+    if config.target_coef <= 0:
+        return []
+    from talker_rl.tools._oracle import SegmentationOracle
+    from talker_rl.transforms import InstructionParser, ObjectDetection
+
+    return [InstructionParser(), ObjectDetection(SegmentationOracle())]
 
 
 def _lr(config: TrainSFTConfig, step: int) -> float:
@@ -510,6 +538,13 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
             f"--overwrite to move it aside to {out.name}.old-<timestamp> and start over, or another --out."
         )
     facts = _demo_facts(config.demos)  # raises FileNotFoundError for a missing demo directory
+    if config.target_coef > 0 and not facts["oracle_detection"]:
+        raise ValueError(
+            f"--target-coef {config.target_coef} labels the named object's pixel with the oracle detector, which reads "
+            f"the demos' {schema.SEGMENTATION_KEY!r}, {schema.OBJECT_IDS_KEY!r} and {schema.OBJECT_NAMES_KEY!r}; the "
+            f"demos in {config.demos!r} lack one of them. Collect them from a simulator env (talker-rl collect), or "
+            "pass --target-coef 0."
+        )
     if not config.overwrite:
         _check_resumable(out, config)
     pieces = ctx.world_size * config.grad_accum_steps
@@ -543,7 +578,8 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
         # without prefetching the shifts draw from the sampler's generator: its saved state resumes both exactly
         augment=RandomShift(config.augment_pad, generator=shifts) if config.augment == "shift" else None,
         prefetch=config.prefetch,
-        transforms=[PromptTransform(policy.prompt_builder, scheme=config.scheme)]
+        transforms=_target_pixel_transforms(config)
+        + [PromptTransform(policy.prompt_builder, scheme=config.scheme)]
         + ([CallTargetFromCaption()] if config.call_coef > 0 else []),  # call label: caption != ""
         device=ctx.device,
     )
@@ -571,7 +607,7 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
             "annotate them with non_keyframe='empty' (the default), or pass --call-coef 0."
         )
     loss_fn = MaskedBCLoss(policy, scheme=config.scheme, text_coef=config.text_coef, label_sigma=config.label_sigma,
-                           call_coef=config.call_coef)
+                           call_coef=config.call_coef, target_coef=config.target_coef)
     if config.call_coef > 0:
         loss_fn.set_keys(call_target=schema.TOOL_CALL_TARGET_KEY)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
