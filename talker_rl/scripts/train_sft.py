@@ -376,7 +376,8 @@ def _target_pixel_transforms(config: TrainSFTConfig) -> list:
     The evidence transforms in their row mode (replay-buffer samples: each row
     from its own observation): the instruction's target query, then the
     segmentation oracle's centroid of that object, ``("evidence", "objects",
-    "uv")`` slot 0; NaN where it is not visible (the loss leaves the row out).
+    "uv")`` slot 0, on every row (the demos store no keyframe flag); NaN where it
+    is not visible (the loss leaves the row out).
     """
     if config.target_coef <= 0:
         return []
