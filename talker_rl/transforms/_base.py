@@ -50,6 +50,10 @@ _RESET_KEY = "_reset"
 # (shape without batch dims, dtype, fill value of an empty / abstained entry)
 Field = tuple[tuple[int, ...], torch.dtype, Any]
 
+# batches up to this many rows take the Python-number fast paths (one env, a few envs)
+_FEW_ROWS = 8
+_COUNTER_DTYPES = (torch.int64, torch.float32)  # tool_calls, tool_time
+
 
 # -- helpers shared by every transform of the package ----------------------------
 def _numpy(tensor: torch.Tensor) -> np.ndarray:
@@ -63,13 +67,23 @@ def _numpy(tensor: torch.Tensor) -> np.ndarray:
     return (tensor.float() if tensor.dtype is torch.bfloat16 else tensor).numpy()  # numpy has no bfloat16
 
 
+def _any(value) -> bool:
+    """``bool(value.any())``, at a Python call's cost for a plain CPU tensor (a keyframe flag
+    ``[*B, 1]`` is read several times per env step: torch's and numpy's ``any`` cost more)."""
+    if type(value) is torch.Tensor and value.is_cpu:
+        if value.numel() == 1:
+            return bool(value.item())
+        return bool(np.count_nonzero(_numpy(value)))  # nonzero: what any tests
+    return bool(value.any())
+
+
 def _key_str(key: NestedKey) -> str:
     return repr(key if isinstance(key, str) else tuple(key))
 
 
 def _require(transform: Transform, td: TensorDictBase, key: NestedKey, arg: str):
     """``td.get(key)`` or a KeyError naming the transform, the key and the argument."""
-    value = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
+    value = _get(td, key)
     if value is None:
         raise KeyError(
             f"{type(transform).__name__}: required key {_key_str(key)} is not in the "
@@ -158,6 +172,13 @@ def _nontensor_data(value):
         if data is not _RESET_KEY:
             return data
     return value.data if isinstance(value, NonTensorData) else value
+
+
+def _flat_list(nested: list, dims: int) -> list:
+    """The leaves of a ``tolist()`` of a ``[*B, X]`` tensor (``dims`` batch dims), in row order."""
+    for _ in range(dims):
+        nested = [x for row in nested for x in row]
+    return nested
 
 
 def _nest(rows: list, batch_shape: torch.Size) -> list:
@@ -280,6 +301,19 @@ def _get_many(td: TensorDictBase | None, keys) -> list:
     return out
 
 
+def _get(td: TensorDictBase | None, key: NestedKey):
+    """``_get_many(td, (key,))[0]``: one key (most reads of a step are of one key)."""
+    if td is None:
+        return None
+    parent, leaf = _split_key(tuple(key) if type(key) is list else key)
+    node = _node(td, parent)
+    if node is None:
+        return td.get(key, None)
+    if type(node) is TensorDict:
+        return node._tensordict.get(leaf, None)
+    return node.get(leaf, None)
+
+
 def _set_many(td: TensorDictBase, items, *, validated: bool = False) -> TensorDictBase:
     """``td.set(key, value)`` for each item, setting leaves on their parent node
     (a nested-key set costs about twice as much; this runs on every env step).
@@ -308,6 +342,42 @@ def _set_many(td: TensorDictBase, items, *, validated: bool = False) -> TensorDi
     return td
 
 
+def _store(td: TensorDictBase, keys: tuple, values) -> TensorDictBase:
+    """``_set_many(td, zip(keys, values), validated=True)`` with the leaves of each parent
+    node stored in one pass (keys grouped once per key tuple: on every env step, the
+    per-key work of a set dominated steps without keyframe). For values that satisfy
+    ``td``'s batch size and device, as ``validated=True`` requires."""
+    try:
+        groups = _group_indices(keys)
+    except TypeError:  # a list key (unhashable)
+        return _set_many(td, zip(keys, values), validated=True)
+    values = values if type(values) in (list, tuple) else list(values)
+    for parent, leaves, indices in groups:
+        node = _node(td, parent) if parent else td
+        if node is None:
+            node = _create_node(td, parent)
+        if type(node) is TensorDict and not node._is_locked:
+            entries = node._tensordict
+            for leaf, i in zip(leaves, indices):
+                entries[leaf] = values[i]
+        else:  # a locked or non-plain node: the general path
+            _set_many(td, [(keys[i], values[i]) for i in indices], validated=True)
+    return td
+
+
+@functools.lru_cache(maxsize=256)
+def _group_indices(keys: tuple) -> tuple:
+    """``keys`` grouped by parent node, in first-seen order, with their positions:
+    ``((parent, (leaf, ...), (index, ...)), ...)``."""
+    groups: dict = {}
+    for i, key in enumerate(keys):
+        parent, leaf = _split_key(key)
+        leaves, indices = groups.setdefault(parent, ([], []))
+        leaves.append(leaf)
+        indices.append(i)
+    return tuple((parent, tuple(leaves), tuple(indices)) for parent, (leaves, indices) in groups.items())
+
+
 @functools.lru_cache(maxsize=256)
 def _group_keys(keys: tuple) -> tuple:
     """``keys`` grouped by parent node, in first-seen order: ``((parent, (leaf, ...)), ...)``."""
@@ -318,11 +388,15 @@ def _group_keys(keys: tuple) -> tuple:
     return tuple((parent, tuple(leaves)) for parent, leaves in groups.items())
 
 
-def _copy_many(source: TensorDictBase, target: TensorDictBase, keys: tuple) -> TensorDictBase | None:
+def _copy_many(
+    source: TensorDictBase, target: TensorDictBase, keys: tuple, groups: tuple | None = None
+) -> TensorDictBase | None:
     """``_set_many(target, zip(keys, _get_many(source, keys)), validated=_same_layout(...))``
     with one dict update per parent node: the same objects, stored as that would store
-    them. None, with nothing written, when ``source`` lacks one of the keys."""
-    groups = _group_keys(keys)
+    them. None, with nothing written, when ``source`` lacks one of the keys. ``groups``:
+    ``_group_keys(keys)``, when the caller holds it."""
+    if groups is None:
+        groups = _group_keys(keys)
     found = []
     for parent, leaves in groups:
         node = _node(source, parent)
@@ -355,11 +429,12 @@ def _same_layout(td: TensorDictBase | None, other: TensorDictBase) -> bool:
 def _rows(td: TensorDictBase, key: NestedKey, rows: torch.Tensor) -> torch.Tensor:
     """The given flat rows (distinct, sorted) of a tensor entry, ``[len(rows), *tail]``; a
     view of the entry when they are all its rows: do not write into it."""
-    value = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
+    value = _get(td, key)
     if value is None:
         value = td.get(key)  # TensorDict's own error for a missing key
-    tail = value.shape[td.batch_dims :]
-    flat = value.reshape(-1, *tail)
+    dims = td.batch_dims
+    # one batch dim: the entry is [n, *tail] already (no reshape, which costs a torch call)
+    flat = value if dims == 1 and value.dim() > 0 else value.reshape(-1, *value.shape[dims:])
     if rows.numel() == flat.shape[0]:
         # rows are distinct and sorted (keyframe rows): all of them is the entry itself, a view
         # (the callers copy before writing), without an index copy
@@ -397,6 +472,7 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
     """Simulator context of one flat row for oracle backends (only the keys present)."""
     context: dict[str, Any] = {}
     n = batch_shape.numel()
+    dims = len(batch_shape)
     names = [name for name, key in keys.items() if key is not None]
     values = _get_many(td, [keys[name] for name in names])  # each parent looked up once
     for name, value in zip(names, values):
@@ -404,10 +480,15 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
             continue
         if isinstance(value, torch.Tensor):
             if value.is_cpu and not value.requires_grad and value.dtype is not torch.bfloat16:
-                # the same view as reshape / index / .numpy() in torch, at numpy's cost
-                array = value.numpy().reshape(n, *value.shape[len(batch_shape) :])[row]
+                # the same view as reshape / index / .numpy() in torch, at numpy's cost (no
+                # batch dim: the entry itself; one: its row)
+                array = value.numpy()
+                if dims == 1 and array.ndim:
+                    array = array[row]
+                elif dims or not array.ndim:
+                    array = array.reshape(n, *array.shape[dims:])[row]
             else:
-                array = value.reshape(n, *value.shape[len(batch_shape) :])[row].cpu().numpy()
+                array = value.reshape(n, *value.shape[dims:])[row].cpu().numpy()
             if name in ("depth", "segmentation") and array.ndim == 3 and array.shape[0] == 1:
                 array = array[0]
             context[name] = array
@@ -417,13 +498,16 @@ def _context_row(td: TensorDictBase, keys: Mapping[str, NestedKey], row: int, ba
 
 
 def _image_row(td: TensorDictBase, key: NestedKey, row: int, batch_shape) -> np.ndarray:
-    image = _get_many(td, (tuple(key) if isinstance(key, list) else key,))[0]
+    image = _get(td, key)
     if image is None:
         image = td.get(key)  # TensorDict's own error for a missing key
     n = batch_shape.numel()
     if image.is_cpu and not image.requires_grad:
         # numpy's reshape / index / transpose: the same strided view, at numpy's cost
-        return image.numpy().reshape(n, *image.shape[len(batch_shape) :])[row].transpose(1, 2, 0)
+        array = image.numpy()
+        if len(batch_shape) == 0:
+            return array.transpose(1, 2, 0)
+        return array.reshape(n, *array.shape[len(batch_shape) :])[row].transpose(1, 2, 0)
     return image.reshape(n, *image.shape[len(batch_shape) :])[row].permute(1, 2, 0).cpu().numpy()
 
 
@@ -591,6 +675,18 @@ class _EvidenceTransform(Transform):
 
 
 # -- the keyframe mechanism -------------------------------------------------------
+def _keyframe_rows(keyframe, n: int) -> torch.Tensor:
+    """Flat bool ``[n]``: the rows whose keyframe flag is set (all rows without a flag)."""
+    if keyframe is None:
+        return torch.ones(n, dtype=torch.bool)
+    if type(keyframe) is torch.Tensor and keyframe.is_cpu and keyframe.dtype is torch.bool and keyframe.numel() == n:
+        # one flag per row: its any is the flag itself (copied: the entry is not aliased)
+        return torch.from_numpy(keyframe.numpy().reshape(n).copy())
+    if keyframe.is_cpu and not keyframe.requires_grad:
+        return torch.from_numpy(keyframe.numpy().reshape(n, -1).any(-1))  # numpy: cheaper on [n, 1]
+    return keyframe.reshape(n, -1).any(-1).cpu()
+
+
 class _KeyframeToolTransform(_EvidenceTransform):
     """Base of the tool transforms: runs :meth:`_compute` on keyframe rows only.
 
@@ -672,12 +768,7 @@ class _KeyframeToolTransform(_EvidenceTransform):
 
     # -- pieces -----------------------------------------------------------------
     def _keyframes(self, td: TensorDictBase, n: int) -> torch.Tensor:
-        keyframe = _get_many(td, (self.keyframe_key,))[0]
-        if keyframe is None:
-            return torch.ones(n, dtype=torch.bool)
-        if keyframe.is_cpu and not keyframe.requires_grad:
-            return torch.from_numpy(keyframe.numpy().reshape(n, -1).any(-1))  # numpy: cheaper on [n, 1]
-        return keyframe.reshape(n, -1).any(-1).cpu()
+        return _keyframe_rows(_get(td, self.keyframe_key), n)
 
     @staticmethod
     def _empty_string(width: int | None):
@@ -707,10 +798,11 @@ class _KeyframeToolTransform(_EvidenceTransform):
         device = td.device
         fields = self._fields(td)
         keyframes_np = _numpy(keyframes)
-        n_kf = int(keyframes_np.sum())
+        n_kf = int(np.count_nonzero(keyframes_np))
         every_row = n_kf == n  # the common keyframe step: nothing to merge, nothing carried
         # (numpy on the flat [n] masks: a handful of rows, where each torch op costs more)
-        rows = torch.arange(n) if every_row else torch.from_numpy(np.flatnonzero(keyframes_np))
+        flat_rows = np.arange(n, dtype=np.int64) if every_row else np.flatnonzero(keyframes_np).astype(np.int64)
+        rows = torch.from_numpy(flat_rows)
         tensors, strings, calls, seconds = self._run(td, rows)
         if every_row:
             carry = None
@@ -729,6 +821,10 @@ class _KeyframeToolTransform(_EvidenceTransform):
                 value = tensors[key]
                 if value.dtype != dtype:
                     value = value.to(dtype)
+                if len(batch_shape) == 1 and value.shape == (*batch_shape, *shape):
+                    # [n, *shape] is [*B, *shape] already: no reshape (a torch call per field)
+                    items.append((key, value if device is None else value.to(device)))
+                    continue
             else:
                 previous = previous_values[i] if previous_values is not None else None
                 if previous is not None and tuple(previous.shape[td.batch_dims :]) != tuple(shape):
@@ -765,9 +861,14 @@ class _KeyframeToolTransform(_EvidenceTransform):
         if self.tool_slots:
             items += self._counter_items(td, prev, fresh, rows, calls, seconds, n_kf, every_row)
         layout = prev is None or _same_layout(prev, td)
-        _set_many(td, items, validated=layout)
+        if layout:
+            _store(td, tuple(key for key, _ in items), [value for _, value in items])
+        else:
+            _set_many(td, items)
         # string entries built by _string_stack ([*B, ...], no device) or carried from prev:
         # TensorDict.set stores them as they are when td has no device, so skip its validation
+        if not string_items:
+            return td
         return _set_many(td, string_items, validated=layout and device is None)
 
     def _counter_items(self, td, prev, fresh, rows, calls, seconds, n_kf: int, every_row: bool) -> list:
@@ -775,6 +876,10 @@ class _KeyframeToolTransform(_EvidenceTransform):
         (zero on ``fresh`` rows) plus this step's ``calls`` / ``seconds`` in the own slots."""
         batch_shape = td.batch_size
         n = batch_shape.numel()
+        if n <= _FEW_ROWS:
+            items = self._counter_items_few(td, prev, fresh, rows, calls, seconds, n_kf)
+            if items is not None:
+                return items
         device = td.device
         items = []
         slots = list(self.tool_slots)
@@ -813,6 +918,61 @@ class _KeyframeToolTransform(_EvidenceTransform):
             items.append((key, value if device is None else value.to(device)))
         return items
 
+    def _counter_items_few(self, td, prev, fresh, rows, calls, seconds, n_kf: int) -> list | None:
+        """:meth:`_counter_items` for a few rows on Python numbers (numpy's per-call cost
+        dominated it on a single env): the same int64 sums, and float32 sums computed in
+        float64 and rounded once (exact: a float32 sum rounded from float64 is the float32
+        sum). None (the numpy path) unless the counters and deltas are plain CPU tensors of
+        the counters' dtypes."""
+        batch_shape = td.batch_size
+        dims = len(batch_shape)
+        n = batch_shape.numel()
+        width = len(schema.TOOL_NAMES)
+        slots = self.tool_slots
+        keys = self._counter_keys()
+        bases = _get_many(prev, keys)
+        currents = _get_many(td, keys)
+        kf_rows = rows.tolist() if n_kf else ()
+        fresh_rows = None
+        device = td.device
+        items = []
+        for key, delta, dtype, np_dtype, base, current in zip(
+            keys, (calls, seconds), _COUNTER_DTYPES, (np.int64, np.float32), bases, currents
+        ):
+            if base is not None and not (base.dim() == dims + 1 and base.shape[-1] == width):
+                base = None  # another shape: zeros, as the numpy path
+            if current is not None and not (current.dim() == dims + 1 and current.shape[-1] == width):
+                current = None
+            for value in (base, current, delta if n_kf else None):
+                if value is not None and not (type(value) is torch.Tensor and value.is_cpu and value.dtype is dtype):
+                    return None
+            if n_kf and delta is not None and delta.shape != (n_kf, len(slots)):
+                return None  # not [N, len(tool_slots)]: the numpy path (and its error)
+            if base is None:
+                counts = [0] * (n * width)
+            else:
+                counts = _flat_list(base.tolist(), dims)
+                if fresh_rows is None:
+                    fresh_rows = [r for r, f in enumerate(fresh.tolist()) if f]
+                for r in fresh_rows:
+                    counts[r * width : (r + 1) * width] = [0] * width
+            if current is not None:
+                value = _flat_list(current.tolist(), dims)
+                for r in range(n):  # the own slots from the previous step, the others as found
+                    for c in slots:
+                        value[r * width + c] = counts[r * width + c]
+            else:
+                value = counts
+            if n_kf and delta is not None:
+                added = _flat_list(delta.tolist(), 1)  # [n_kf, len(slots)]
+                k = len(slots)
+                for i, r in enumerate(kf_rows):
+                    for j, c in enumerate(slots):
+                        value[r * width + c] += added[i * k + j]
+            value = torch.from_numpy(np.array(value, dtype=np_dtype).reshape(*batch_shape, width))
+            items.append((key, value if device is None else value.to(device)))
+        return items
+
     # -- torchrl hooks ----------------------------------------------------------
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         n = next_tensordict.batch_size.numel()
@@ -820,13 +980,13 @@ class _KeyframeToolTransform(_EvidenceTransform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         _check_batch(self, tensordict, next_tensordict)
-        flag = _get_many(next_tensordict, (self.keyframe_key,))[0]
-        if flag is not None and not bool(_numpy(flag).any() if isinstance(flag, torch.Tensor) else flag.any()):
+        flag = _get(next_tensordict, self.keyframe_key)
+        if flag is not None and not _any(flag):
             carried = self._carry_all(tensordict, next_tensordict)
             if carried is not None:
                 return carried
         n = next_tensordict.batch_size.numel()
-        keyframes = self._keyframes(next_tensordict, n)
+        keyframes = _keyframe_rows(flag, n)
         # numpy's zeros: torch.zeros costs more on a handful of rows
         return self._update(next_tensordict, tensordict, keyframes, torch.from_numpy(np.zeros(n, dtype=bool)))
 
@@ -967,8 +1127,8 @@ class _DerivedEvidenceTransform(_EvidenceTransform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         _check_batch(self, tensordict, next_tensordict)
-        keyframe = next_tensordict.get(self.keyframe_key, None)
-        if self.skip_non_keyframes and keyframe is not None and not bool(keyframe.any()):
+        keyframe = _get(next_tensordict, self.keyframe_key)
+        if self.skip_non_keyframes and keyframe is not None and not _any(keyframe):
             previous = _get_many(tensordict, self.out_keys)
             if all(isinstance(p, torch.Tensor) for p in previous):
                 return _set_many(
@@ -984,46 +1144,63 @@ class _DerivedEvidenceTransform(_EvidenceTransform):
         return self._compute_all(tensordict)
 
 
-def _carries(transform: Transform, next_tensordict: TensorDictBase, flags: dict | None = None) -> list | None:
-    """The keys ``transform`` would copy unchanged from the step's input (no keyframe
-    in the batch), or None when it has to run. ``flags`` caches, per keyframe key,
-    whether the batch has a keyframe (valid while the keyframe flag is not rewritten)."""
+def _has_keyframe(next_tensordict: TensorDictBase, key, flags: dict | None) -> bool:
+    """Whether the batch has a keyframe (no flag: every row is one). ``flags`` caches it per
+    keyframe key (valid while the keyframe flag is not rewritten)."""
+    if flags is not None and key in flags:
+        return flags[key]
+    flag = _get(next_tensordict, key)
+    any_keyframe = True if flag is None else _any(flag)
+    if flags is not None:
+        flags[key] = any_keyframe
+    return any_keyframe
+
+
+def _carry_config(transform: Transform):
+    """``(keyframe key, carried keys)`` of a transform that copies its outputs from the
+    step's input on a step without keyframe, None for one that always runs: configuration."""
     if not isinstance(transform, (_KeyframeToolTransform, _DerivedEvidenceTransform)):
         return None
+    keys = transform._carry_keys()
+    if keys is None:
+        return None
     key = transform.keyframe_key
-    key = tuple(key) if type(key) is list else key
-    if flags is not None and key in flags:
-        any_keyframe = flags[key]
-    else:
-        flag = _get_many(next_tensordict, (key,))[0]
-        if flag is None:
-            any_keyframe = True
-        elif type(flag) is torch.Tensor and flag.is_cpu and not flag.requires_grad:
-            any_keyframe = bool(flag.numpy().any())  # numpy: cheaper on [*B, 1]
-        else:
-            any_keyframe = bool(flag.any())
-        if flags is not None:
-            flags[key] = any_keyframe
-    return None if any_keyframe else transform._carry_keys()
+    return tuple(key) if type(key) is list else key, keys
 
 
-def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+def _step_carrying(
+    transforms, tensordict: TensorDictBase, next_tensordict: TensorDictBase, plans: dict | None = None
+) -> TensorDictBase:
     """``Compose._step`` where consecutive transforms with nothing to compute copy
     their outputs from the step's input in one pass (the same values as their own
     ``_step``; the copies are batched because on a fast env the per-key cost of a
-    TensorDict ``set`` dominates a step without keyframe)."""
+    TensorDict ``set`` dominates a step without keyframe). ``plans`` caches what depends
+    on the transforms' configuration only: which of them carry and the keys they copy."""
     pending: list = []
     # whether the batch has a keyframe, per keyframe key: read once, after the
     # transform that wrote it (a transform that runs may rewrite it, so it clears this)
     flags: dict = {}
+    if plans is None:
+        config = [(t, _carry_config(t)) for t in transforms]
+    else:
+        order = ("config", *transforms)
+        config = plans.get(order)
+        if config is None:
+            config = plans[order] = [(t, _carry_config(t)) for t in order[1:]]
 
     def flush(td):
         if not pending:
             return td
-        # each key once (the counters and the object slots are outputs of several
-        # transforms: the same value from the input), in the order first written
-        keys = tuple(dict.fromkeys(tuple(key) if type(key) is list else key for _, group in pending for key in group))
-        copied = _copy_many(tensordict, td, keys)
+        run = ("run", *(transform for transform, _ in pending))
+        plan = None if plans is None else plans.get(run)
+        if plan is None:
+            # each key once (the counters and the object slots are outputs of several
+            # transforms: the same value from the input), in the order first written
+            keys = tuple(dict.fromkeys(tuple(key) if type(key) is list else key for _, group in pending for key in group))
+            plan = (keys, _group_keys(keys))
+            if plans is not None:
+                plans[run] = plan
+        copied = _copy_many(tensordict, td, *plan)
         if copied is not None:
             td = copied
         else:  # some input lacks the state: let each transform handle it
@@ -1032,10 +1209,9 @@ def _step_carrying(transforms, tensordict: TensorDictBase, next_tensordict: Tens
         pending.clear()
         return td
 
-    for transform in transforms:
-        keys = _carries(transform, next_tensordict, flags)
-        if keys is not None:
-            pending.append((transform, keys))
+    for transform, carry in config:
+        if carry is not None and not _has_keyframe(next_tensordict, carry[0], flags):
+            pending.append((transform, carry[1]))
             continue
         next_tensordict = flush(next_tensordict)
         next_tensordict = transform._step(tensordict, next_tensordict)

@@ -148,8 +148,9 @@ class DepthEstimation(_KeyframeToolTransform):
                     f"map of shape {depth.shape} for an image of {image.shape[:2]}; it must "
                     f"return [H, W]."
                 )
-            low, high = (depth.min(), depth.max()) if depth.size else (0.0, 0.0)
-            if np.isfinite(low) and np.isfinite(high):
+            # np.minimum / np.maximum reductions: what min / max compute, without their wrappers
+            low, high = (np.minimum.reduce(depth, None), np.maximum.reduce(depth, None)) if depth.size else (0.0, 0.0)
+            if math.isfinite(low) and math.isfinite(high):
                 finite = depth  # no NaN / inf (they would show in min or max): no masked copy
             else:
                 finite = depth[np.isfinite(depth)]
@@ -160,9 +161,9 @@ class DepthEstimation(_KeyframeToolTransform):
                     f"values in [{low:.3g}, {high:.3g}]; a relative depth "
                     f"map must lie in [0, 1] (1 = near)."
                 )
-            maps.append(torch.from_numpy(np.clip(depth, 0.0, 1.0))[None])
-        # one keyframe row (a single env): a view of its fresh map, not a stacked copy
-        stacked = maps[0][None] if len(maps) == 1 else torch.stack(maps)
+            maps.append(np.clip(depth, 0.0, 1.0)[None])
+        # one keyframe row (a single env): its fresh map as [1, 1, H, W], not a stacked copy
+        stacked = torch.from_numpy(maps[0][None] if len(maps) == 1 else np.stack(maps))
         calls = torch.from_numpy(np.ones((len(maps), 1), dtype=np.int64))
         return (
             {self.out_key: stacked},
@@ -246,17 +247,24 @@ def _sample_patches_median_np(depth_map: np.ndarray, uv: np.ndarray, *, radius: 
     return out.reshape(*batch, -1).astype(np.float32, copy=False)
 
 
-def _sample_patches_median_py(depth_map: np.ndarray, uv: np.ndarray, *, radius: int) -> np.ndarray:
+def _sample_patches_median_py(
+    depth_map: np.ndarray, uv: np.ndarray, *, radius: int, mask: np.ndarray | None = None
+) -> np.ndarray:
     """:func:`_sample_patches_median_np` on Python floats, for a few points (a keyframe of
     a single env): each patch is read as one small slice, its valid (non-NaN) pixels
-    sorted and the lower median picked, the same selection, value for value."""
+    sorted and the lower median picked, the same selection, value for value. ``mask``
+    (the shape of ``uv`` without its last dim): NaN where it is false, as ``np.where``."""
     batch = depth_map.shape[:-3]
     height, width = depth_map.shape[-2:]
     maps = depth_map.reshape(-1, height, width)
     points = uv.reshape(maps.shape[0], -1, 2).tolist()
+    used = None if mask is None else iter(mask.reshape(-1).tolist())
     out = []
     for image, row in zip(maps, points):
         for u, v in row:
+            if used is not None and not next(used):
+                out.append(math.nan)
+                continue
             if not (math.isfinite(u) and math.isfinite(v)):
                 out.append(math.nan)
                 continue
@@ -372,20 +380,31 @@ class DepthSampling(_DerivedEvidenceTransform):
 
     def _compute_all(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         td = next_tensordict
-        depth_map = _require(self, td, self.depth_map_key, "depth_map_key")
+        keys = [self.depth_map_key]
+        for uv_key, mask_key, _, _ in self._pairs:
+            keys += (uv_key, mask_key)
+        found = _get_many(td, keys)  # one look-up per node
+        depth_map = found[0]
+        if depth_map is None:
+            depth_map = _require(self, td, self.depth_map_key, "depth_map_key")  # its KeyError
         # float32 medians in numpy (see _sample_patches_median_np: the same values)
         depth = _numpy(depth_map) if self.statistic == "median" and depth_map.dtype is torch.float32 else None
         device = td.device
         items = []
-        for uv_key, mask_key, out_key, arg in self._pairs:
-            uv = _require(self, td, uv_key, arg)
-            mask = _get_many(td, (mask_key,))[0]
+        for i, (uv_key, mask_key, out_key, arg) in enumerate(self._pairs):
+            uv, mask = found[1 + 2 * i], found[2 + 2 * i]
+            if uv is None:
+                uv = _require(self, td, uv_key, arg)
             if depth is not None and uv.dtype is torch.float32:
                 uv_np = _numpy(uv)
-                sample = _sample_patches_median_py if uv_np.size <= 2 * _FEW_POINTS else _sample_patches_median_np
-                values = sample(depth, uv_np, radius=self.radius)
-                if mask is not None:
-                    values = np.where(_numpy(mask).astype(bool), values, np.float32("nan"))
+                mask_np = None if mask is None else _numpy(mask)
+                if uv_np.size <= 2 * _FEW_POINTS and (mask_np is None or mask_np.shape == uv_np.shape[:-1]):
+                    # the mask applied point by point (what np.where does for a mask of that shape)
+                    values = _sample_patches_median_py(depth, uv_np, radius=self.radius, mask=mask_np)
+                else:
+                    values = _sample_patches_median_np(depth, uv_np, radius=self.radius)
+                    if mask_np is not None:
+                        values = np.where(mask_np.astype(bool), values, np.float32("nan"))
                 value = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))
                 # a fresh float32 [*B, N] (the inputs' batch dims) on td's device, as td.set stores it
                 items.append((out_key, value if device is None else value.to(device)))

@@ -19,6 +19,7 @@ from talker_rl.transforms._base import (
     _check_image,
     _context_row,
     _flat_strings,
+    _get,
     _get_many,
     _image_row,
     _KeyframeToolTransform,
@@ -28,6 +29,7 @@ from talker_rl.transforms._base import (
     _same_layout,
     _set_many,
     _spec_shape,
+    _store,
     _string_stack,
     _check_batch,
 )
@@ -60,6 +62,13 @@ def _context_keys(
         "intrinsics": intrinsics_key,
         "extrinsics": extrinsics_key,
     }
+
+
+def _filled(shape: tuple, dtype, fill) -> np.ndarray:
+    """``np.full(shape, fill, dtype)`` (what it does, without its Python wrapper)."""
+    array = np.empty(shape, dtype=dtype)
+    array.fill(fill)
+    return array
 
 
 def _inside(uv, width: int, height: int) -> bool:
@@ -294,12 +303,14 @@ class ObjectDetection(_ObjectTool):
         fields = self._out(k)
         # filled in numpy (a few scalars per match: numpy item assignment is much cheaper than
         # torch's; the same float32 / int64 / bool values), handed over as tensors at the end
-        out = {
-            key: np.full((n, *shape), fill, dtype=_NP_DTYPES[dtype]) for key, (shape, dtype, fill) in fields.items()
-        }
+        out = {key: _filled((n, *shape), _NP_DTYPES[dtype], fill) for key, (shape, dtype, fill) in fields.items()}
+        uv, score, source = out[self.uv_key], out[self.score_key], out[self.source_key]
+        matches_uv, matches_score = out[self.matches_uv_key], out[self.matches_score_key]
+        matches_mask = out[self.matches_mask_key]
         calls = np.zeros((n, 1), dtype=np.int64)
         seconds = np.zeros((n, 1), dtype=np.float32)
-        height, width = self._image(td).shape[-2:]
+        height, width = (int(size) for size in self._image(td).shape[-2:])
+        min_score = self.min_score
         for i, (row, queries) in enumerate(zip(rows.tolist(), self._queries(td, rows, k))):
             active = [j for j, q in enumerate(queries) if q]
             if not active:
@@ -317,20 +328,19 @@ class ObjectDetection(_ObjectTool):
                     f"(possibly empty) list per query."
                 )
             for j, detections in zip(active, results):
-                kept = [
-                    d for d in detections
-                    if float(d.score) >= self.min_score and _inside(d.uv, int(width), int(height))
-                ]
+                kept = [d for d in detections if float(d.score) >= min_score and _inside(d.uv, width, height)]
                 kept.sort(key=lambda d: -float(d.score))
                 kept = kept[:m]
                 for r, det in enumerate(kept):
-                    out[self.matches_uv_key][i, j, r] = np.array([float(det.uv[0]), float(det.uv[1])], dtype=np.float32)
-                    out[self.matches_score_key][i, j, r] = float(det.score)
-                    out[self.matches_mask_key][i, j, r] = True
+                    # element by element: the same float32 roundings as one array assignment
+                    matches_uv[i, j, r, 0] = float(det.uv[0])
+                    matches_uv[i, j, r, 1] = float(det.uv[1])
+                    matches_score[i, j, r] = float(det.score)
+                    matches_mask[i, j, r] = True
                 if kept:
-                    out[self.uv_key][i, j] = out[self.matches_uv_key][i, j, 0]
-                    out[self.score_key][i, j] = float(kept[0].score)
-                    out[self.source_key][i, j] = schema.SOURCE_DETECTOR
+                    uv[i, j] = matches_uv[i, j, 0]
+                    score[i, j] = float(kept[0].score)
+                    source[i, j] = schema.SOURCE_DETECTOR
         out = {key: torch.from_numpy(value) for key, value in out.items()}
         return out, {}, torch.from_numpy(calls), torch.from_numpy(seconds)
 
@@ -516,7 +526,7 @@ class VLMLocator(_ObjectTool):
         defaults = self._out(k)
         out = {}
         for key, (shape, dtype, _) in defaults.items():
-            value = _get_many(td, (key,))[0]
+            value = _get(td, key)
             if type(value) is not torch.Tensor or value.dtype is not dtype or not value.is_cpu:
                 return None
             if tuple(value.shape[td.batch_dims :]) != shape:
@@ -546,11 +556,15 @@ class VLMLocator(_ObjectTool):
         _check_batch(self, prev, td)
         batch_shape = td.batch_size
         n = batch_shape.numel()
-        flag = _get_many(td, (self.keyframe_key,))[0]
+        flag = _get(td, self.keyframe_key)
         if n == 0 or (flag is not None and not (type(flag) is torch.Tensor and flag.is_cpu)):
             return None
-        if flag is not None and not bool(_numpy(flag).reshape(n, -1).any(-1).all()):
-            return None
+        if flag is not None:
+            flags = _numpy(flag)
+            # one flag per row: all set is n nonzero flags (numpy's any / all cost more)
+            every = np.count_nonzero(flags) == n if flags.size == n else bool(flags.reshape(n, -1).any(-1).all())
+            if not every:
+                return None
         self._image(td)  # the general path's checks and errors
         k = self._num_slots(td)
         if self.__dict__.get("_k") != k:  # the width of the string outputs (as _fields sets it)
@@ -562,7 +576,7 @@ class VLMLocator(_ObjectTool):
                 return None
             if tuple(value.shape[td.batch_dims :]) != shape:
                 return None
-        rows = torch.arange(n)
+        rows = torch.from_numpy(np.arange(n, dtype=np.int64))
         scores = _numpy(values[0]).reshape(n, k).tolist()
         sources = _numpy(values[1]).reshape(n, k).tolist()
         for row_queries, row_sources, row_scores in zip(self._queries(td, rows, k), sources, scores):
@@ -573,7 +587,11 @@ class VLMLocator(_ObjectTool):
         fresh = torch.from_numpy(np.zeros(n, dtype=bool))
         calls = torch.from_numpy(np.zeros((n, 1), dtype=np.int64))
         seconds = torch.from_numpy(np.zeros((n, 1), dtype=np.float32))
-        _set_many(td, self._counter_items(td, prev, fresh, rows, calls, seconds, n, True), validated=layout)
+        counters = self._counter_items(td, prev, fresh, rows, calls, seconds, n, True)
+        if layout:
+            _store(td, tuple(key for key, _ in counters), [value for _, value in counters])
+        else:
+            _set_many(td, counters)
         empty = _string_stack([[""] * k for _ in range(n)], batch_shape)  # the shared empty entry
         strings = [(self.descriptions_key, empty), (self.raw_text_key, empty)]
         return _set_many(td, strings, validated=layout and td.device is None)

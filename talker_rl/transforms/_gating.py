@@ -21,6 +21,7 @@ from talker_rl.transforms._base import (
     _set_many,
     _set_spec,
     _spec_shape,
+    _store,
 )
 
 __all__ = ["KeyframeGate", "GATING_SCHEDULES"]
@@ -43,18 +44,20 @@ def _flat(rows, n: int) -> list:
     return rows
 
 
+_SMALL_DTYPES = frozenset((torch.bool, torch.float32, torch.float64, torch.int64, torch.int32, torch.uint8))
+
+
 def _small_rows(value, batch_size: torch.Size) -> list | None:
     """A ``[*B, A]`` CPU tensor as ``n`` lists of ``A`` Python numbers (None: not one)."""
-    if type(value) is not torch.Tensor or not value.is_cpu or value.shape[: len(batch_size)] != batch_size:
+    dims = len(batch_size)
+    if type(value) is not torch.Tensor or not value.is_cpu or value.dim() != dims + 1:
         return None
-    if value.dtype not in (torch.bool, torch.float32, torch.float64, torch.int64, torch.int32, torch.uint8):
-        return None
-    if value.numel() == 0 or value.dim() != len(batch_size) + 1:
+    if value.dtype not in _SMALL_DTYPES or (dims and value.shape[:dims] != batch_size) or value.numel() == 0:
         return None
     rows = value.tolist()
-    for _ in range(len(batch_size) - 1):
+    for _ in range(dims - 1):
         rows = [r for row in rows for r in row]
-    return rows if len(batch_size) else [rows]
+    return rows if dims else [rows]
 
 
 class KeyframeGate(_EvidenceTransform):
@@ -358,23 +361,22 @@ class KeyframeGate(_EvidenceTransform):
         if device is not None and device.type != "cpu":
             return None
         batch_size = next_tensordict.batch_size
-        state = _get_many(tensordict, self._state_keys)
+        shape = (*batch_size, 1)
+        # the state and the previous gripper state in one look-up (one per parent node)
+        found = _get_many(tensordict, (*self._state_keys, self.gripper_open_key))
+        state = found[:4]
         has_prev = True
         for value, dtype in zip(state, _STATE_DTYPES):
             if value is None:
                 has_prev = False
-            elif not (
-                type(value) is torch.Tensor and value.dtype is dtype and value.is_cpu
-                and value.dim() == len(batch_size) + 1 and value.shape[: len(batch_size)] == batch_size
-                and value.numel() == n
-            ):
+            elif not (type(value) is torch.Tensor and value.dtype is dtype and value.is_cpu and value.shape == shape):
                 return None
         gripper = prev_gripper = None
         if self.on_gripper_change:
             gripper = _small_rows(_require(self, next_tensordict, self.gripper_open_key, "gripper_open_key"), batch_size)
             if gripper is None:
                 return None
-            value = _get_many(tensordict, (self.gripper_open_key,))[0]
+            value = found[4]
             if value is not None:
                 if not isinstance(value, torch.Tensor) or value.shape[: tensordict.batch_dims] != tensordict.batch_size:
                     value = None  # the numpy path ignores it too
@@ -421,13 +423,13 @@ class KeyframeGate(_EvidenceTransform):
             out_steps.append(s)
             out_decisions.append(0 if kf else d)
             out_chunk.append(c)
-        shape = (*batch_size, 1)
-        ints = np.array((out_steps, out_decisions, out_chunk), dtype=np.int64).reshape(3, *shape)
-        flags = np.array((out_kf, out_dec, out_pending), dtype=bool).reshape(3, *shape)
+        # flat lists: numpy builds them faster than nested sequences
+        ints = np.array(out_steps + out_decisions + out_chunk, dtype=np.int64).reshape(3, *shape)
+        flags = np.array(out_kf + out_dec + out_pending, dtype=bool).reshape(3, *shape)
         keys = (self.keyframe_key, self.decision_key, *self._state_keys)
         # fresh [*B, 1] CPU tensors (rows of two new arrays): nothing for TensorDict.set to validate
         values = (flags[0], flags[1], ints[0], ints[1], ints[2], flags[2])
-        return _set_many(next_tensordict, zip(keys, map(torch.from_numpy, values)), validated=True)
+        return _store(next_tensordict, keys, [torch.from_numpy(v) for v in values])
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self.forward(next_tensordict)

@@ -1,6 +1,7 @@
 """Analytic gripper localisation: project the end effectors into the evidence image."""
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -11,6 +12,7 @@ from torchrl.data import Composite
 
 from talker_rl import schema
 from talker_rl.transforms._base import (
+    _get,
     _KeyframeToolTransform,
     _numpy,
     _require,
@@ -130,6 +132,8 @@ def _project_np(points, intrinsics, extrinsics, *, height: int, width: int):
         camera = p @ np.swapaxes(E[..., :3, :3], -1, -2) + E[..., None, :3, 3]
         z = camera[..., 2]
         pixels = camera @ np.swapaxes(K, -1, -2)
+        if z.size <= _FEW_POINTS:
+            return _pixels_py(pixels, z, height=height, width=width)
         in_front = z > _MIN_DEPTH
         uv = pixels[..., :2] / np.where(in_front, z, 1.0)[..., None]
         u, v = uv[..., 0], uv[..., 1]
@@ -137,6 +141,30 @@ def _project_np(points, intrinsics, extrinsics, *, height: int, width: int):
         visible &= np.isfinite(uv).all(-1)
         uv = np.where(visible[..., None], uv, np.nan).astype(np.float32)
     return torch.from_numpy(uv), torch.from_numpy(visible)
+
+
+# up to this many points, the division and the visibility test run on Python floats
+_FEW_POINTS = 16
+
+
+def _pixels_py(pixels: np.ndarray, z: np.ndarray, *, height: int, width: int):
+    """The end of :func:`_project_np` (from the float64 camera-frame products) on Python
+    floats, for a few points: the same float64 quotients and comparisons, and the same
+    rounding to float32, without numpy's per-call cost on a handful of numbers."""
+    nan = math.nan
+    isfinite = math.isfinite
+    uv, visible = [], []
+    right, bottom = width - 0.5, height - 0.5
+    for (px, py, _), depth in zip(pixels.reshape(-1, 3).tolist(), z.reshape(-1).tolist()):
+        in_front = depth > _MIN_DEPTH
+        scale = depth if in_front else 1.0
+        u, v = px / scale, py / scale
+        seen = in_front and -0.5 <= u < right and -0.5 <= v < bottom and isfinite(u) and isfinite(v)
+        uv.append((u, v) if seen else (nan, nan))
+        visible.append(seen)
+    shape = z.shape
+    out_uv = np.array(uv, dtype=np.float32).reshape(*shape, 2)
+    return torch.from_numpy(out_uv), torch.from_numpy(np.array(visible, dtype=bool).reshape(shape))
 
 
 class GripperProjection(_KeyframeToolTransform):
@@ -225,7 +253,7 @@ class GripperProjection(_KeyframeToolTransform):
         if self.image_size is not None:
             # the size is given: no lookup (a plain-tensor "observation" cannot hold the image key)
             return self.image_size
-        image = td.get(self.image_key, None)
+        image = _get(td, self.image_key)
         if image is not None:
             return int(image.shape[-2]), int(image.shape[-1])
         if self.image_size is None:

@@ -13,6 +13,7 @@ from talker_rl import schema
 from talker_rl.tools._instructions import parse_instruction
 from talker_rl.transforms._base import (
     _flat_strings,
+    _get,
     _get_many,
     _nontensor_data,
     _same_layout,
@@ -20,6 +21,7 @@ from talker_rl.transforms._base import (
     _leaf_spec,
     _require,
     _set_spec,
+    _store,
     _string_spec,
     _string_stack,
 )
@@ -134,18 +136,14 @@ class InstructionParser(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # the instruction rarely changes within an episode: then the previous step's
         # queries and mask are the answer (a pure function of the instruction)
-        before, now = (
-            _nontensor_data(value)
-            for value in _get_many(tensordict, (self.instruction_key,)) + _get_many(next_tensordict, (self.instruction_key,))
-        )
+        before, queries, mask = _get_many(tensordict, (self.instruction_key, self.queries_key, self.mask_key))
+        before = _nontensor_data(before)
+        now = _nontensor_data(_get(next_tensordict, self.instruction_key))
         if isinstance(before, str) and isinstance(now, str) and before == now:
-            queries, mask = _get_many(tensordict, (self.queries_key, self.mask_key))
             if queries is not None and isinstance(mask, torch.Tensor) and mask.shape[:-1] == next_tensordict.batch_size:
-                return _set_many(
-                    next_tensordict,
-                    ((self.queries_key, queries), (self.mask_key, mask)),
-                    validated=_same_layout(tensordict, next_tensordict),
-                )
+                if _same_layout(tensordict, next_tensordict):
+                    return _store(next_tensordict, (self.queries_key, self.mask_key), (queries, mask))
+                return _set_many(next_tensordict, ((self.queries_key, queries), (self.mask_key, mask)))
         return self._call(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

@@ -63,7 +63,9 @@ class EvidencePipeline(Compose):
 
     def _step(self, tensordict, next_tensordict):
         _check_batch(self, tensordict, next_tensordict)
-        return _step_carrying(self.transforms, tensordict, next_tensordict)
+        # the carried keys of each run of carrying transforms (configuration: built once)
+        plans = self.__dict__.setdefault("_carry_plans", {})
+        return _step_carrying(self._modules["transforms"], tensordict, next_tensordict, plans)
 
 _HF_CLASSES = {
     "depth": ("talker_rl.tools._hf_depth", "TransformersDepth"),

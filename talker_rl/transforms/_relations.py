@@ -1,6 +1,8 @@
 """Spatial relations between the gripper(s) and the objects, and among the objects."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -86,6 +88,71 @@ def _relation_codes_np(offset: np.ndarray, depth_diff: np.ndarray, *, pixel_dead
     code = np.concatenate([uv, z[..., None]], axis=-1).astype(np.int64, copy=False)
     code[np.isnan(np.concatenate([offset, depth_diff[..., None]], axis=-1))] = RELATION_UNKNOWN
     return code
+
+
+# up to this many (reference, object) pairs in the batch, relations run on Python floats
+_FEW_PAIRS = 256
+
+
+def _relations_py(g_uv, o_uv, g_depth, o_depth, mask, pixel_dead_zone: float, depth_dead_zone: float) -> list:
+    """:meth:`SpatialRelations._compute_all_np` on Python floats, for a few pairs (a
+    single env's keyframe): from the float32 inputs ``[*B, A, 2]``, ``[*B, K, 2]``,
+    ``[*B, A]``, ``[*B, K]`` and the bool mask ``[*B, K]`` (or None), the six outputs as
+    numpy arrays. The differences are float32 differences (computed in float64 and
+    rounded once, which is exact for a difference of two float32), and the codes are
+    read from the rounded differences, as the numpy path compares them."""
+    nan = math.nan
+    batch = o_uv.shape[:-2]
+    a, k = g_uv.shape[-2], o_uv.shape[-2]
+    rows = math.prod(batch)
+    g_uv_rows = g_uv.reshape(rows, a * 2).tolist()
+    o_uv_rows = o_uv.reshape(rows, k * 2).tolist()
+    g_d_rows = g_depth.reshape(rows, a).tolist()
+    o_d_rows = o_depth.reshape(rows, k).tolist()
+    mask_rows = None if mask is None else mask.reshape(rows, k).tolist()
+    g_offset, g_diff, o_offset, o_diff = [], [], [], []
+    for r in range(rows):
+        ouv, od = o_uv_rows[r], o_d_rows[r]
+        if mask_rows is not None:
+            used = mask_rows[r]
+            ouv = [x if used[j // 2] else nan for j, x in enumerate(ouv)]
+            od = [x if used[j] else nan for j, x in enumerate(od)]
+        guv, gd = g_uv_rows[r], g_d_rows[r]
+        for i in range(a):
+            gu, gv, depth = guv[2 * i], guv[2 * i + 1], gd[i]
+            for j in range(k):
+                g_offset += (ouv[2 * j] - gu, ouv[2 * j + 1] - gv)
+                g_diff.append(od[j] - depth)
+        for i in range(k):
+            ou, ov, depth = ouv[2 * i], ouv[2 * i + 1], od[i]
+            for j in range(k):
+                if i == j:  # an object with itself: no relation
+                    o_offset += (nan, nan)
+                    o_diff.append(nan)
+                else:
+                    o_offset += (ou - ouv[2 * j], ov - ouv[2 * j + 1])
+                    o_diff.append(depth - od[j])
+    # rounded to float32 here, and the codes read from the rounded values
+    g_offset = np.array(g_offset, dtype=np.float32).reshape(*batch, a, k, 2)
+    g_diff = np.array(g_diff, dtype=np.float32).reshape(*batch, a, k)
+    o_offset = np.array(o_offset, dtype=np.float32).reshape(*batch, k, k, 2)
+    o_diff = np.array(o_diff, dtype=np.float32).reshape(*batch, k, k)
+    pixel, depth = float(np.float32(pixel_dead_zone)), float(np.float32(depth_dead_zone))  # compared in float32
+    unknown, neither = RELATION_UNKNOWN, RELATION_NEITHER
+    left, right, above, below = RELATION_LEFT, RELATION_RIGHT, RELATION_ABOVE, RELATION_BELOW
+    nearer, farther = RELATION_NEARER, RELATION_FARTHER
+    out = []
+    for offset, diff in ((g_offset, g_diff), (o_offset, o_diff)):
+        codes = []
+        for (du, dv), dd in zip(offset.reshape(-1, 2).tolist(), diff.reshape(-1).tolist()):
+            # x != x: NaN, an unknown relation; the two sides of a dead zone are disjoint
+            codes += (
+                unknown if du != du else left if du < -pixel else right if du > pixel else neither,
+                unknown if dv != dv else above if dv < -pixel else below if dv > pixel else neither,
+                unknown if dd != dd else farther if dd < -depth else nearer if dd > depth else neither,
+            )
+        out.append(np.array(codes, dtype=np.int64).reshape(*diff.shape, 3))
+    return [g_offset, g_diff, out[0], o_offset, o_diff, out[1]]
 
 
 class SpatialRelations(_DerivedEvidenceTransform):
@@ -248,19 +315,41 @@ class SpatialRelations(_DerivedEvidenceTransform):
         """:meth:`_compute_all` in numpy: the same float32 differences and codes, element
         for element, without torch's per-op dispatch (which dominated these [*B, K, K] sizes)."""
         nan = np.float32("nan")
-        g_uv = _numpy(_require(self, td, self.gripper_uv_key, "gripper_uv_key")).astype(np.float32)
-        o_uv = _numpy(_require(self, td, self.objects_uv_key, "objects_uv_key")).astype(np.float32)
-
-        def depth(key, arg, like):
-            if key is None:
-                return np.full(like.shape[:-1], nan, dtype=np.float32)
-            return _numpy(_require(self, td, key, arg)).astype(np.float32)
-
-        g_depth = depth(self.gripper_depth_key, "gripper_depth_key", g_uv)
-        o_depth = depth(self.objects_depth_key, "objects_depth_key", o_uv)
-        mask = _get_many(td, (self.objects_mask_key,))[0]
+        inputs = (
+            (self.gripper_uv_key, "gripper_uv_key"),
+            (self.objects_uv_key, "objects_uv_key"),
+            (self.gripper_depth_key, "gripper_depth_key"),
+            (self.objects_depth_key, "objects_depth_key"),
+        )
+        present = [key for key, _ in inputs if key is not None]
+        values = iter(_get_many(td, (*present, self.objects_mask_key)))  # one look-up per node
+        arrays = []
+        for key, arg in inputs:
+            if key is None:  # no depth: NaN differences (like the pixels' leading shape)
+                arrays.append(np.full(arrays[-2].shape[:-1], nan, dtype=np.float32))
+                continue
+            value = next(values)
+            if value is None:
+                value = _require(self, td, key, arg)  # its KeyError
+            # no copy: nothing below writes into the inputs
+            arrays.append(_numpy(value).astype(np.float32, copy=False))
+        g_uv, o_uv, g_depth, o_depth = arrays
+        mask = next(values)
         if mask is not None:
             mask = _numpy(mask).astype(bool)
+        if (
+            g_uv.ndim >= 2
+            and g_uv.shape[:-1] == g_depth.shape
+            and o_uv.shape[:-1] == o_depth.shape
+            and g_uv.shape[:-2] == o_uv.shape[:-2]
+            and g_uv.shape[-1] == o_uv.shape[-1] == 2
+            and (mask is None or mask.shape == o_depth.shape)
+            and o_uv.size // 2 * (g_uv.shape[-2] + o_uv.shape[-2]) <= _FEW_PAIRS
+        ):
+            # a few pairs of the layout the evidence transforms write: Python floats
+            values = _relations_py(g_uv, o_uv, g_depth, o_depth, mask, self.pixel_dead_zone, self.depth_dead_zone)
+            return self._write_np(td, values)
+        if mask is not None:
             o_uv = np.where(mask[..., None], o_uv, nan)
             o_depth = np.where(mask, o_depth, nan)
         g_offset = o_uv[..., None, :, :] - g_uv[..., :, None, :]  # [*B, A, K, 2]
@@ -275,6 +364,9 @@ class SpatialRelations(_DerivedEvidenceTransform):
             g_offset, g_diff, _relation_codes_np(g_offset, g_diff, **zones),
             o_offset, o_diff, _relation_codes_np(o_offset, o_diff, **zones),
         ]
+        return self._write_np(td, values)
+
+    def _write_np(self, td: TensorDictBase, values: list) -> TensorDictBase:
         device = td.device
         items = []
         for key, value in zip(self._outputs, values):

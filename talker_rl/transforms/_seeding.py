@@ -20,6 +20,7 @@ from talker_rl.transforms._base import (
     _same_layout,
     _set_many,
     _set_spec,
+    _store,
     mix_seed,
 )
 
@@ -152,11 +153,10 @@ class EpisodeSeed(_EvidenceTransform):
             n = next_tensordict.batch_size.numel()
             return self._write(next_tensordict, self._derive(next_tensordict), torch.zeros(n, dtype=torch.int64))
         # the seed tensor is never modified: the next step holds the same object
-        return _set_many(
-            next_tensordict,
-            ((self.seed_key, seed), (self.step_key, step + 1)),
-            validated=_same_layout(tensordict, next_tensordict),
-        )
+        items = ((self.seed_key, seed), (self.step_key, step + 1))
+        if _same_layout(tensordict, next_tensordict):
+            return _store(next_tensordict, (self.seed_key, self.step_key), (seed, items[1][1]))
+        return _set_many(next_tensordict, items)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self.forward(next_tensordict)

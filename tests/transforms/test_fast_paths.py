@@ -250,3 +250,212 @@ def test_evidence_pipeline_matches_its_transforms_one_by_one(options, num_envs):
     assert any(keyframes) and not all(keyframes)
     calls = out_fast["next", "evidence", "tool_calls"].reshape(-1, 3).sum(0).tolist()
     assert calls[1] > 0 and (calls[2] > 0) == ("detector_threshold" in options or "detector_dropout" in options)
+
+
+def _general_paths(monkeypatch):
+    """Switch off the few-rows fast paths, so that the general (numpy / torch) paths run."""
+    import talker_rl.transforms._base as base
+    import talker_rl.transforms._depth as depth
+    import talker_rl.transforms._geometry as geometry
+    import talker_rl.transforms._relations as relations
+
+    monkeypatch.setattr(base, "_FEW_ROWS", -1)
+    monkeypatch.setattr(geometry, "_FEW_POINTS", -1)
+    monkeypatch.setattr(relations, "_FEW_PAIRS", -1)
+    monkeypatch.setattr(depth, "_FEW_POINTS", -1)
+    monkeypatch.setattr(gating, "_SMALL_BATCH", -1)
+
+
+@pytest.mark.parametrize("batch", [(), (1,), (3,), (2, 2)])
+def test_few_rows_tool_counters_match_the_numpy_path(batch, monkeypatch):
+    from talker_rl.tools import ScriptedVLM, SegmentationOracle, SimDepth
+    from talker_rl.transforms import DepthEstimation, ObjectDetection, VLMLocator
+
+    width = len(schema.TOOL_NAMES)
+    n = int(np.prod(batch, dtype=np.int64))
+    generator = torch.Generator().manual_seed(0)
+    tools = [DepthEstimation(SimDepth()), ObjectDetection(SegmentationOracle()), VLMLocator(ScriptedVLM())]
+    for trial in range(300):
+        tool = tools[trial % 3]
+        prev, td = TensorDict({}, batch_size=batch), TensorDict({}, batch_size=batch)
+        draw = torch.rand(6, generator=generator)
+        if draw[0] < 0.8:
+            scale = 10.0 ** float(torch.randint(-6, 3, (), generator=generator))  # float32 sums that round
+            prev.set(schema.TOOL_CALLS_KEY, torch.randint(0, 50, (*batch, width), generator=generator))
+            prev.set(schema.TOOL_TIME_KEY, torch.rand(*batch, width, generator=generator) * scale)
+        if draw[1] < 0.5:  # written by a tool before this one in the step
+            td.set(schema.TOOL_CALLS_KEY, torch.randint(0, 50, (*batch, width), generator=generator))
+            td.set(schema.TOOL_TIME_KEY, torch.rand(*batch, width, generator=generator))
+        if draw[2] < 0.1:  # another shape: ignored by both paths
+            prev.set(schema.TOOL_CALLS_KEY, torch.randint(0, 50, (*batch, 2), generator=generator))
+        keyframes = torch.rand(n, generator=generator) < 0.6
+        if draw[3] < 0.4:
+            keyframes[:] = True
+        fresh = torch.rand(n, generator=generator) < 0.3
+        rows = keyframes.nonzero().squeeze(-1)
+        n_kf = int(keyframes.sum())
+        calls = torch.randint(0, 3, (n_kf, 1), generator=generator)
+        seconds = torch.rand(n_kf, 1, generator=generator) * 1e-3
+        if draw[4] < 0.2:
+            calls = seconds = None
+        args = (td, prev if draw[5] < 0.95 else None, fresh, rows, calls, seconds, n_kf, n_kf == n)
+        assert tool._counter_items_few(*args[:-1]) is not None  # the fast path is taken
+        fast = tool._counter_items(*args)
+        with monkeypatch.context() as patch:
+            _general_paths(patch)
+            slow = tool._counter_items(*args)
+        assert [k for k, _ in fast] == [k for k, _ in slow]
+        for (_, a), (_, b) in zip(fast, slow):
+            assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+
+
+def test_python_pixels_match_the_numpy_projection(monkeypatch):
+    import talker_rl.transforms._geometry as geometry
+
+    generator = torch.Generator().manual_seed(2)
+    for trial in range(600):
+        batch = [(), (1,), (3,)][trial % 3]
+        dtype = [torch.float32, torch.float64][trial % 2]
+        points = torch.randn(*batch, 1 + trial % 3, 3, generator=generator) * [0.5, 3.0][trial % 2]
+        points = points + torch.tensor([0.0, 0.0, 1.5])
+        if trial % 7 == 0:
+            points[..., 0] = float("nan")
+        if trial % 11 == 0:
+            points[..., 2] = -1.0  # behind the camera
+        if trial % 13 == 0:
+            points[..., 1] = float("inf")
+        extrinsics = torch.eye(4).repeat(*batch, 1, 1)
+        extrinsics[..., :3, 3] = torch.randn(*batch, 3, generator=generator) * 0.1
+        intrinsics = torch.tensor([[100.0 + trial, 0, 63.5], [0, 101.0, 60.2], [0, 0, 1]]).expand(*batch, 3, 3)
+        args = (points.to(dtype), intrinsics.to(dtype), extrinsics.to(dtype))
+        fast = geometry._project_np(*args, height=128, width=96)
+        with monkeypatch.context() as patch:
+            patch.setattr(geometry, "_FEW_POINTS", -1)
+            slow = geometry._project_np(*args, height=128, width=96)
+        for a, b in zip(fast, slow):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            assert a.numpy().tobytes() == b.numpy().tobytes()  # NaN bits too
+
+
+def test_python_relations_match_the_numpy_path(monkeypatch):
+    import talker_rl.transforms._relations as relations
+    from talker_rl.transforms import SpatialRelations
+
+    rng = np.random.default_rng(0)
+    for trial in range(600):
+        batch = [(), (1,), (3,), (2, 2)][trial % 4]
+        arms, slots = 1 + trial % 2, [1, 2, 4][trial % 3]
+        scale = [1, 10, 1e-3, 1e6][trial % 4]
+        g_uv = (rng.standard_normal((*batch, arms, 2)) * 20 * scale).astype(np.float32)
+        o_uv = (rng.standard_normal((*batch, slots, 2)) * 20 * scale).astype(np.float32)
+        g_depth = rng.random((*batch, arms)).astype(np.float32)
+        o_depth = rng.random((*batch, slots)).astype(np.float32)
+        for array in (g_uv, o_uv, g_depth, o_depth):
+            array[rng.random(array.shape) < 0.15] = np.nan
+        if trial % 5 == 0:  # on the dead zones' edges
+            o_uv[..., 0] = g_uv[..., :1, 0] + 5.0
+            o_depth[...] = 0.05
+        td = TensorDict(
+            {
+                "evidence": {
+                    "gripper": {"uv": torch.from_numpy(g_uv), "depth": torch.from_numpy(g_depth)},
+                    "objects": {
+                        "uv": torch.from_numpy(o_uv),
+                        "depth": torch.from_numpy(o_depth),
+                        "mask": torch.from_numpy(rng.random((*batch, slots)) < 0.7),
+                    },
+                }
+            },
+            batch_size=batch,
+        )
+        if trial % 7 == 0:
+            del td["evidence", "objects", "mask"]
+        transform = SpatialRelations(
+            pixel_dead_zone=[5.0, 0.0, 0.3][trial % 3],
+            depth_dead_zone=[0.05, 0.0][trial % 2],
+            gripper_depth_key=None if trial % 11 == 0 else schema.GRIPPER_DEPTH_KEY,
+        )
+        fast = transform._compute_all(td.clone())
+        with monkeypatch.context() as patch:
+            patch.setattr(relations, "_FEW_PAIRS", -1)
+            slow = transform._compute_all(td.clone())
+        for key in transform.out_keys:
+            a, b = fast.get(key), slow.get(key)
+            assert a.dtype == b.dtype and a.shape == b.shape, key
+            assert a.numpy().tobytes() == b.numpy().tobytes(), (trial, key)  # NaN bits too
+
+
+def test_python_depth_patches_apply_the_mask_as_np_where():
+    rng = np.random.default_rng(1)
+    for trial in range(300):
+        batch = [(), (1,), (2,)][trial % 3]
+        height, width = [(8, 8), (16, 12), (5, 7)][trial % 3]
+        depth = rng.random((*batch, 1, height, width), dtype=np.float32)
+        if trial % 2:
+            depth[rng.random(depth.shape) < 0.3] = np.nan
+        uv = (rng.random((*batch, 1 + trial % 5, 2)) * np.array([width + 4, height + 4]) - 2).astype(np.float32)
+        uv[rng.random(uv.shape[:-1]) < 0.2] = np.nan
+        mask = rng.random(uv.shape[:-1]) < 0.6
+        if trial % 4 == 0:  # a non-bool mask: its truth value, as astype(bool)
+            mask = mask * rng.choice(np.float32([0.5, np.nan, 1.0]), size=mask.shape)
+        radius = trial % 3
+        fast = _sample_patches_median_py(depth, uv, radius=radius, mask=mask)
+        expected = np.where(mask.astype(bool), _sample_patches_median_np(depth, uv, radius=radius), np.float32("nan"))
+        assert fast.dtype == np.float32 and fast.shape == expected.shape
+        np.testing.assert_array_equal(fast, expected)
+
+
+@pytest.mark.parametrize(
+    "options, lengths",
+    [
+        ({}, (13,)),
+        ({}, (13, 7)),  # batch 2, the second env resets alone ("_reset" masks)
+        ({"detector_threshold": 0.99}, (9,)),  # the VLM asked on every used slot
+        ({"detector_dropout": 0.5, "centroid_noise_px": 2.0, "vlm_noise_px": 1.0, "decision_every": 2}, (13, 7)),
+    ],
+)
+def test_evidence_pipeline_fast_paths_match_the_general_paths(options, lengths, monkeypatch):
+    """A rollout through every few-rows fast path (and the pipeline's batched carrying)
+    writes exactly what the general paths write: a plain Compose with the fast paths off."""
+    from torchrl.envs import Compose, SerialEnv, TransformedEnv
+
+    from talker_rl.testing import PointTabletopEnv
+    from talker_rl.transforms import VLMLocator, make_evidence_pipeline
+
+    def env(pipeline):
+        makers = [lambda n=n: PointTabletopEnv(image_size=32, max_episode_steps=n) for n in lengths]
+        base = makers[0]() if len(makers) == 1 else SerialEnv(len(makers), makers)
+        return TransformedEnv(base, pipeline)
+
+    def rollout(e):
+        e.set_seed(3)
+        td = e.reset()
+        generator = torch.Generator().manual_seed(0)
+        steps = []
+        for t in range(24):
+            action = (torch.rand(e.action_spec.shape, generator=generator) * 2 - 1) * 0.3
+            action[..., -1] = 1.0 if (t // 5) % 2 else -1.0
+            out, td = e.step_and_maybe_reset(td.set("action", action))
+            steps.append((_leaves(out), _leaves(td)))
+        return steps
+
+    fast = rollout(env(make_evidence_pipeline(period=3, **options)))
+    with monkeypatch.context() as patch:
+        _general_paths(patch)
+        patch.setattr(VLMLocator, "_step_unasked", lambda self, prev, td: None)
+        slow = rollout(env(Compose(*make_evidence_pipeline(period=3, **options))))
+    resets = 0
+    for t, (pair_fast, pair_slow) in enumerate(zip(fast, slow)):
+        for a, b in zip(pair_fast, pair_slow):
+            assert list(a) == list(b), t
+            for key, x in a.items():
+                y = b[key]
+                if isinstance(x, torch.Tensor):
+                    assert x.dtype == y.dtype and x.shape == y.shape, key
+                    if "tool_time" not in str(key):  # wall time: other clocks
+                        torch.testing.assert_close(x, y, rtol=0, atol=0, equal_nan=True, msg=str(key))
+                else:
+                    assert x.tolist() == y.tolist(), key
+        done = pair_fast[0][("next", "done")]
+        resets += int(done.any() and not done.all())
+    assert resets > 0 or len(lengths) == 1
