@@ -81,8 +81,8 @@ plots them next to the CSV files):
     ``action_bin_error``: mean distance in bins between the argmax and the label of the action tokens.
     ``separator_accuracy``: fraction of separators predicted exactly.
     ``text_accuracy``: fraction of evidence tokens predicted exactly (schemes a/b).
-    ``loss_target``: Huber loss of the target head's pixel estimate, times ``--target-coef`` (``--target-coef`` > 0).
-    ``target_pixel_error``: mean pixel distance of that estimate from the evidence's (``--target-coef`` > 0).
+    ``loss_target``: Huber loss of the target head's pixel estimate, times ``--target-coef``.
+    ``target_pixel_error``: mean distance in pixels of that estimate from the oracle's.
     ``grad_norm``: gradient norm before clipping.
     ``lr``: learning rate of the step (linear warm-up, then cosine decay to 10 %).
 """
