@@ -34,7 +34,7 @@ def main() -> None:
     from talker_rl.envs import make_env
     from talker_rl.envs.experts import make_expert
     from talker_rl.evaluation._checkpoint import load_policy
-    from talker_rl.tools._oracle import SegmentationOracle
+    from talker_rl.tools import SegmentationOracle
     from talker_rl.transforms import InstructionParser, ObjectDetection
 
     torch.set_num_threads(args.threads)

@@ -381,7 +381,7 @@ def _target_pixel_transforms(config: TrainSFTConfig) -> list:
     """
     if config.target_coef <= 0:
         return []
-    from talker_rl.tools._oracle import SegmentationOracle
+    from talker_rl.tools import SegmentationOracle
     from talker_rl.transforms import InstructionParser, ObjectDetection
 
     return [InstructionParser(), ObjectDetection(SegmentationOracle())]

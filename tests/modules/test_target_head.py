@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
+from tensordict.nn import TensorDictModule
 
 from talker_rl import schema
 from talker_rl.data import DemoWriter, load_demos, load_episode, read_manifest
@@ -139,6 +140,19 @@ def test_loss_target_errors():
         MaskedBCLoss(policy, target_coef=1.0)(bad)
     with pytest.raises(KeyError, match="target_uv.*target_head=True"):
         MaskedBCLoss(_policy(), target_coef=1.0)(td)
+    flat = td.clone()
+    flat["observation", "image"] = torch.zeros(3, 16, 16, dtype=torch.uint8)
+    with pytest.raises(ValueError, match=r"target_image\) must be shaped \[\*B, C, H, W\]"):
+        MaskedBCLoss(policy, target_coef=1.0)._target_uv(flat, (3,))
+
+    class ThreeNumbers(torch.nn.Module):  # any actor: here one whose estimate has 3 numbers, not 2
+        def forward(self, tokens):
+            return torch.zeros(*tokens.shape, 256), torch.zeros(tokens.shape[0], 3)
+
+    actor = TensorDictModule(ThreeNumbers(), in_keys=[schema.ACTION_TOKENS_KEY],
+                             out_keys=[schema.ACTION_LOGITS_KEY, schema.TARGET_UV_KEY])
+    with pytest.raises(ValueError, match=r"the target estimate must be shaped \[\*B, 2\] = \[3, 2\], got \(3, 3\)"):
+        MaskedBCLoss(actor, use_text_logits=False, target_coef=1.0)(td)
 
 
 def test_the_head_survives_a_checkpoint(tmp_path):

@@ -93,21 +93,27 @@ def test_numpy_projection_rejects_singular_intrinsics_after_a_regular_one():
         project_to_pixels(points, torch.zeros(3, 3), extrinsics, height=4, width=4)
 
 
+def _random_depth_case(rng, trial: int, *, ties: bool):
+    """A depth map ``[*B, 1, H, W]`` (NaN holes on odd trials), pixels ``[*B, P, 2]`` (some NaN, some
+    off the image) and a radius; ``ties``: medians with ties and pixels on .5 on some trials."""
+    batch = [(), (1,), (2,)][trial % 3]
+    height, width = [(8, 8), (16, 12), (5, 7)][trial % 3]
+    depth = rng.random((*batch, 1, height, width), dtype=np.float32)
+    if trial % 2:
+        depth[rng.random(depth.shape) < 0.3] = np.nan
+    if ties and trial % 4 == 0:
+        depth = depth.round(1)  # ties in the median
+    uv = (rng.random((*batch, 1 + trial % 5, 2)) * np.array([width + 4, height + 4]) - 2).astype(np.float32)
+    if ties and trial % 3 == 0:
+        uv = (uv.round() + 0.5 * (rng.random(uv.shape) < 0.5)).astype(np.float32)  # .5: round half to even
+    uv[rng.random(uv.shape[:-1]) < 0.2] = np.nan
+    return depth, uv, trial % 3
+
+
 def test_python_depth_patches_match_numpy_and_torch():
     rng = np.random.default_rng(0)
     for trial in range(300):
-        batch = [(), (1,), (2,)][trial % 3]
-        height, width = [(8, 8), (16, 12), (5, 7)][trial % 3]
-        depth = rng.random((*batch, 1, height, width), dtype=np.float32)
-        if trial % 2:
-            depth[rng.random(depth.shape) < 0.3] = np.nan
-        if trial % 4 == 0:
-            depth = depth.round(1)  # ties in the median
-        uv = (rng.random((*batch, 1 + trial % 5, 2)) * np.array([width + 4, height + 4]) - 2).astype(np.float32)
-        if trial % 3 == 0:
-            uv = (uv.round() + 0.5 * (rng.random(uv.shape) < 0.5)).astype(np.float32)  # .5: round half to even
-        uv[rng.random(uv.shape[:-1]) < 0.2] = np.nan
-        radius = trial % 3
+        depth, uv, radius = _random_depth_case(rng, trial, ties=True)
         fast = _sample_patches_median_py(depth, uv, radius=radius)
         assert fast.dtype == np.float32
         np.testing.assert_array_equal(fast, _sample_patches_median_np(depth, uv, radius=radius))
@@ -388,17 +394,10 @@ def test_python_relations_match_the_numpy_path(monkeypatch):
 def test_python_depth_patches_apply_the_mask_as_np_where():
     rng = np.random.default_rng(1)
     for trial in range(300):
-        batch = [(), (1,), (2,)][trial % 3]
-        height, width = [(8, 8), (16, 12), (5, 7)][trial % 3]
-        depth = rng.random((*batch, 1, height, width), dtype=np.float32)
-        if trial % 2:
-            depth[rng.random(depth.shape) < 0.3] = np.nan
-        uv = (rng.random((*batch, 1 + trial % 5, 2)) * np.array([width + 4, height + 4]) - 2).astype(np.float32)
-        uv[rng.random(uv.shape[:-1]) < 0.2] = np.nan
+        depth, uv, radius = _random_depth_case(rng, trial, ties=False)
         mask = rng.random(uv.shape[:-1]) < 0.6
         if trial % 4 == 0:  # a non-bool mask: its truth value, as astype(bool)
             mask = mask * rng.choice(np.float32([0.5, np.nan, 1.0]), size=mask.shape)
-        radius = trial % 3
         fast = _sample_patches_median_py(depth, uv, radius=radius, mask=mask)
         expected = np.where(mask.astype(bool), _sample_patches_median_np(depth, uv, radius=radius), np.float32("nan"))
         assert fast.dtype == np.float32 and fast.shape == expected.shape
