@@ -1,5 +1,5 @@
 """Demonstrations on disk, annotation (the data engine over demos), SFT replay buffers, statistics."""
-from talker_rl.data._augment import RandomShift
+from talker_rl.data._augment import OccludeTarget, RandomShift
 from talker_rl.data._annotate import ANNOTATION_FILE, EvidenceConfig, annotate_demos, build_evidence, read_annotation
 from talker_rl.data._sft import BlankCaptions, GatherActionChunks, SFTDataset, make_sft_buffer, teacher_forced_accuracy
 from talker_rl.data._demos import (
@@ -16,6 +16,7 @@ from talker_rl.data._demos import (
 
 __all__ = [
     "RandomShift",
+    "OccludeTarget",
     "ANNOTATION_FILE",
     "EvidenceConfig",
     "annotate_demos",

@@ -1,4 +1,4 @@
-"""Image augmentation for behaviour cloning from images (DrQ / robomimic random shift)."""
+"""Image augmentation for behaviour cloning from images: DrQ / robomimic random shift, and hiding the named object."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -11,7 +11,7 @@ from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
 
-__all__ = ["RandomShift"]
+__all__ = ["RandomShift", "OccludeTarget"]
 
 
 class RandomShift(Transform):
@@ -132,3 +132,162 @@ class RandomShift(Transform):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(pad={self.pad}, in_keys={self.in_keys})"
+
+
+class OccludeTarget(Transform):
+    """Hides the instruction's named object in a random fraction of the samples (modality dropout).
+
+    For each sample, with probability ``prob``, the pixels of the named object's
+    instance mask, grown by ``margin`` pixels (a square dilation), are painted
+    over with the image's per-channel median colour (at these image sizes
+    mostly the table), so that the image no longer shows where the object is.
+    A policy that must still act on such samples has to take the object's
+    position from elsewhere: from the caption, whose pixel numbers were written
+    from the unoccluded frame. It is meant for SFT samples of demos that store
+    the simulator's segmentation, after
+    :class:`~talker_rl.transforms.InstructionParser` (which writes the queries):
+    the query in slot ``slot`` is matched to the scene's object names
+    (:func:`~talker_rl.tools.match_objects`, the first match) and its instance
+    id found in ``object_ids``. A sample whose query is empty or matches no
+    object, or whose object is not in view, is left as it is. Use it for
+    training only.
+
+    Deterministic under a seed, as :class:`RandomShift`: one uniform draw per
+    sample, in row order, from the transform's generator (or the one passed).
+
+    Args:
+        prob (float): probability that a sample's object is hidden. Default 0.5.
+
+    Keyword Args:
+        margin (int): pixels added around the mask on each side. Default 2.
+        slot (int): the query slot of the named object. Default 0 (the
+            instruction's target).
+        seed (int | None): seed of the own generator. Default 0.
+        generator (torch.Generator, optional): draw from this generator instead.
+        image_key, segmentation_key, object_ids_key, object_names_key, queries_key (NestedKey):
+            the uint8 image ``[*B, 3, H, W]``, the instance segmentation
+            ``[*B, 1, H, W]`` (or ``[*B, H, W]``), the objects' instance ids
+            ``[*B, K]``, their names and the parsed queries. Defaults from
+            :mod:`talker_rl.schema`.
+
+    Raises:
+        ValueError: for ``prob`` outside ``[0, 1]``, a negative ``margin`` or
+            ``slot``; at call time, for an image that is not ``[*B, 3, H, W]``
+            or a segmentation of another height and width.
+        KeyError: at call time, when the image, segmentation, object ids,
+            names or queries are missing (naming the key and the fix).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from talker_rl import schema
+        >>> image = torch.full((1, 3, 6, 6), 10, dtype=torch.uint8)
+        >>> image[..., 1:3, 1:3] = 200  # the cube
+        >>> seg = torch.full((1, 1, 6, 6), -1, dtype=torch.int32)
+        >>> seg[..., 1:3, 1:3] = 7
+        >>> td = TensorDict({schema.IMAGE_KEY: image, schema.SEGMENTATION_KEY: seg,
+        ...                  schema.OBJECT_IDS_KEY: torch.tensor([[7]])}, batch_size=[1])
+        >>> _ = td.set_non_tensor(schema.OBJECT_NAMES_KEY, ["cube"])
+        >>> _ = td.set_non_tensor(schema.OBJECT_QUERIES_KEY, ["red cube"])
+        >>> out = OccludeTarget(1.0, margin=0)(td)
+        >>> out[schema.IMAGE_KEY][0, 0].tolist()[1]  # the cube's pixels now show the median colour
+        [10, 10, 10, 10, 10, 10]
+    """
+
+    def __init__(
+        self,
+        prob: float = 0.5,
+        *,
+        margin: int = 2,
+        slot: int = 0,
+        seed: int | None = 0,
+        generator: torch.Generator | None = None,
+        image_key: NestedKey = schema.IMAGE_KEY,
+        segmentation_key: NestedKey = schema.SEGMENTATION_KEY,
+        object_ids_key: NestedKey = schema.OBJECT_IDS_KEY,
+        object_names_key: NestedKey = schema.OBJECT_NAMES_KEY,
+        queries_key: NestedKey = schema.OBJECT_QUERIES_KEY,
+    ) -> None:
+        if not 0.0 <= float(prob) <= 1.0:
+            raise ValueError(f"prob must be in [0, 1] (the fraction of samples whose object is hidden), got {prob}.")
+        if int(margin) < 0:
+            raise ValueError(f"margin must be >= 0 pixels, got {margin}.")
+        if int(slot) < 0:
+            raise ValueError(f"slot must be >= 0 (a query slot of InstructionParser), got {slot}.")
+        super().__init__(in_keys=[image_key], out_keys=[image_key])
+        self.prob, self.margin, self.slot = float(prob), int(margin), int(slot)
+        self.image_key, self.segmentation_key = image_key, segmentation_key
+        self.object_ids_key, self.object_names_key, self.queries_key = object_ids_key, object_names_key, queries_key
+        if generator is not None:
+            self.generator = generator
+        else:
+            self.generator = torch.Generator()
+            if seed is None:
+                self.generator.seed()
+            else:
+                self.generator.manual_seed(int(seed))
+
+    def _require(self, td: TensorDictBase, key: NestedKey, what: str):
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"OccludeTarget: {what} {key!r} is not in the tensordict. It needs demos collected from a simulator "
+                f"env (talker-rl collect stores the segmentation, object ids and names) and InstructionParser in "
+                f"front of it (the queries)."
+            )
+        return value
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        from talker_rl.tools import match_objects
+        from talker_rl.transforms._base import _flat_strings
+
+        image = self._require(next_tensordict, self.image_key, "the image")
+        batch = next_tensordict.batch_size
+        if image.dim() != len(batch) + 3 or image.shape[-3] != 3:
+            raise ValueError(
+                f"OccludeTarget: the image must be [*B, 3, H, W] for batch size {tuple(batch)}, got {tuple(image.shape)}."
+            )
+        height, width = image.shape[-2:]
+        n = batch.numel()
+        # one draw per sample, always (the stream does not depend on the content)
+        hide = (torch.rand(n, generator=self.generator) < self.prob).tolist()
+        if not any(hide):
+            return next_tensordict
+        seg = self._require(next_tensordict, self.segmentation_key, "the segmentation")
+        if tuple(seg.shape[-2:]) != (height, width):
+            raise ValueError(
+                f"OccludeTarget: the segmentation {tuple(seg.shape)} does not match the image's height and width "
+                f"{(height, width)}."
+            )
+        seg = seg.reshape(n, height, width)
+        ids = self._require(next_tensordict, self.object_ids_key, "the object ids").reshape(n, -1).tolist()
+        names = _flat_strings(self._require(next_tensordict, self.object_names_key, "the object names"), batch)
+        queries = _flat_strings(self._require(next_tensordict, self.queries_key, "the queries"), batch)
+        flat = image.reshape(n, 3, height, width).clone()
+        for row in range(n):
+            if not hide[row]:
+                continue
+            row_queries = queries[row] if isinstance(queries[row], (list, tuple)) else [queries[row]]
+            query = row_queries[self.slot] if self.slot < len(row_queries) else ""
+            matches = match_objects(query, list(names[row])) if query else []
+            if not matches or matches[0] >= len(ids[row]):
+                continue
+            mask = seg[row] == int(ids[row][matches[0]])
+            if not bool(mask.any()):
+                continue
+            if self.margin:
+                size = 2 * self.margin + 1
+                grown = F.max_pool2d(mask[None, None].float(), size, stride=1, padding=self.margin)
+                mask = grown[0, 0] > 0
+            fill = flat[row].reshape(3, -1).median(dim=1).values  # the lower median per channel
+            flat[row] = torch.where(mask, fill[:, None, None], flat[row])
+        next_tensordict.set(self.image_key, flat.reshape(image.shape))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(prob={self.prob}, margin={self.margin}, slot={self.slot})"

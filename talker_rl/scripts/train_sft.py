@@ -126,6 +126,10 @@ class TrainSFTConfig:
     """image augmentation of the samples: none, or shift (random shift with replicate padding, DrQ-style)"""
     augment_pad: int = 4
     """largest shift in pixels of --augment shift"""
+    occlude_target: float = 0.0
+    """fraction of the samples whose named object is painted over in the image (its segmentation mask grown by --occlude-margin, filled with the image's median colour): the policy must take its position from the caption there; demos with segmentation; 0: off"""
+    occlude_margin: int = 2
+    """pixels added around the object's mask by --occlude-target"""
     scheme: Literal["inject-action-only", "inject-supervise-text", "generate"] = "inject-action-only"
     """supervision scheme: (c) inject-action-only, (b) inject-supervise-text, (a) generate (Gen-CoT)"""
     out: str = ""
@@ -266,6 +270,12 @@ class TrainSFTConfig:
             raise ValueError(f"prefetch must be 0 or 1, got {self.prefetch} (one prefetch thread keeps the batches reproducible).")
         if self.augment_pad < 0:
             raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}.")
+        if not 0.0 <= self.occlude_target <= 1.0:
+            raise ValueError(
+                f"occlude_target must be in [0, 1] (the fraction of samples whose object is hidden), got {self.occlude_target}."
+            )
+        if self.occlude_margin < 0:
+            raise ValueError(f"occlude_margin must be >= 0 pixels, got {self.occlude_margin}.")
         if self.action_high <= self.action_low:
             raise ValueError(f"action_high ({self.action_high}) must be > action_low ({self.action_low}).")
         from talker_rl.modules import parse_dims
@@ -370,21 +380,31 @@ def _build_policy(config: TrainSFTConfig, facts: dict):
     )
 
 
-def _target_pixel_transforms(config: TrainSFTConfig) -> list:
-    """The target head's labels (``--target-coef > 0``): each sampled row's named object located alone.
+def _target_transforms(config: TrainSFTConfig, generator: torch.Generator) -> list:
+    """What each sampled row needs about the named object (``--target-coef``, ``--occlude-target``).
 
     The evidence transforms in their row mode (replay-buffer samples: each row
-    from its own observation): the instruction's target query, then the
-    segmentation oracle's centroid of that object, ``("evidence", "objects",
-    "uv")`` slot 0, on every row (the demos store no keyframe flag); NaN where it
-    is not visible (the loss leaves the row out).
+    from its own observation): the instruction's target query; with
+    ``--target-coef``, the target head's label, the segmentation oracle's
+    centroid of that object, ``("evidence", "objects", "uv")`` slot 0, on every
+    row (the demos store no keyframe flag; NaN where it is not visible: the
+    loss leaves the row out); with ``--occlude-target``, the object painted
+    over in that fraction of the rows (:class:`~talker_rl.data.OccludeTarget`,
+    drawing from ``generator``). The labels come from the segmentation, so an
+    occluded row keeps its label.
     """
-    if config.target_coef <= 0:
+    if config.target_coef <= 0 and config.occlude_target <= 0:
         return []
+    from talker_rl.data import OccludeTarget
     from talker_rl.tools import SegmentationOracle
     from talker_rl.transforms import InstructionParser, ObjectDetection
 
-    return [InstructionParser(), ObjectDetection(SegmentationOracle())]
+    out = [InstructionParser()]
+    if config.target_coef > 0:
+        out.append(ObjectDetection(SegmentationOracle()))
+    if config.occlude_target > 0:
+        out.append(OccludeTarget(config.occlude_target, margin=config.occlude_margin, generator=generator))
+    return out
 
 
 def _lr(config: TrainSFTConfig, step: int) -> float:
@@ -539,6 +559,13 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
             f"--overwrite to move it aside to {out.name}.old-<timestamp> and start over, or another --out."
         )
     facts = _demo_facts(config.demos)  # raises FileNotFoundError for a missing demo directory
+    if config.occlude_target > 0 and not facts["oracle_detection"]:
+        raise ValueError(
+            f"--occlude-target {config.occlude_target} finds the named object in the demos' "
+            f"{schema.SEGMENTATION_KEY!r}, {schema.OBJECT_IDS_KEY!r} and {schema.OBJECT_NAMES_KEY!r}; the demos in "
+            f"{config.demos!r} lack one of them. Collect them from a simulator env (talker-rl collect), or pass "
+            "--occlude-target 0."
+        )
     if config.target_coef > 0 and not facts["oracle_detection"]:
         raise ValueError(
             f"--target-coef {config.target_coef} labels the named object's pixel with the oracle detector, which reads "
@@ -579,7 +606,7 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
         # without prefetching the shifts draw from the sampler's generator: its saved state resumes both exactly
         augment=RandomShift(config.augment_pad, generator=shifts) if config.augment == "shift" else None,
         prefetch=config.prefetch,
-        transforms=_target_pixel_transforms(config)
+        transforms=_target_transforms(config, shifts)
         + [PromptTransform(policy.prompt_builder, scheme=config.scheme)]
         + ([CallTargetFromCaption()] if config.call_coef > 0 else []),  # call label: caption != ""
         device=ctx.device,
@@ -625,8 +652,10 @@ def _run(config: TrainSFTConfig, ctx, *, progress: bool, progress_position: int)
     start = 0
     saver = training_checkpoint(
         policy, optimizer, sampler, record, sampler_state=dataset.generator_state,
-        # under torchrun the shifts are re-seeded from the sampler's stream every batch: nothing of theirs to save
-        augment=shifts if config.prefetch else None,
+        # under torchrun the shifts are re-seeded from the sampler's stream every batch (nothing of theirs to save),
+        # but not an --occlude-target without --augment shift: its generator is then saved too
+        augment=shifts if config.prefetch or (shifts is not sampler and config.augment == "none"
+                                              and config.occlude_target > 0) else None,
     )
     if scaler.is_enabled():
         saver.register("grad_scaler", scaler)

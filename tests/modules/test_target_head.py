@@ -14,7 +14,7 @@ from talker_rl.distributed import token_counts
 from talker_rl.modules import InContextVLA, PromptTransform
 from talker_rl.objectives import MaskedBCLoss
 from talker_rl.scripts.collect import CollectConfig, collect
-from talker_rl.scripts.train_sft import TrainSFTConfig, _target_pixel_transforms, run
+from talker_rl.scripts.train_sft import TrainSFTConfig, _target_transforms, run
 
 SMALL = {"action_dim": 2, "chunk_size": 2, "hidden_size": 32, "num_layers": 1, "num_heads": 2,
          "image_patch_size": 4, "image_grid_size": 2}
@@ -171,7 +171,7 @@ def test_the_head_survives_a_checkpoint(tmp_path):
 def test_train_sft_labels_are_each_rows_named_object(point_demos):
     buffer = load_demos(point_demos, batch_size=64)
     td = buffer.sample()
-    for transform in _target_pixel_transforms(TrainSFTConfig(demos=str(point_demos), target_coef=1.0)):
+    for transform in _target_transforms(TrainSFTConfig(demos=str(point_demos), target_coef=1.0), torch.Generator()):
         td = transform(td)
     labels = td[schema.OBJECTS_UV_KEY][:, 0]
     finite = torch.isfinite(labels).all(-1)
@@ -181,7 +181,7 @@ def test_train_sft_labels_are_each_rows_named_object(point_demos):
         seg = td[schema.SEGMENTATION_KEY][row, 0]
         rows, cols = (seg == td[schema.OBJECT_IDS_KEY][row, 0]).nonzero(as_tuple=True)
         assert labels[row].tolist() == pytest.approx([cols.float().mean().item(), rows.float().mean().item()], abs=1e-4)
-    assert _target_pixel_transforms(TrainSFTConfig(demos=str(point_demos))) == []
+    assert _target_transforms(TrainSFTConfig(demos=str(point_demos)), torch.Generator()) == []
 
 
 def test_train_sft_target_coef_learns_to_locate(point_demos, tmp_path):
