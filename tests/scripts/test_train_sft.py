@@ -195,3 +195,20 @@ def test_prefetching_resumes_exactly_and_without_augmentation_changes_nothing(de
     assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(ValueError, match="prefetch must be 0 or 1, got 2"):
         TrainSFTConfig(demos=str(demos), prefetch=2)
+
+
+@pytest.mark.parametrize("prefetch", [0, 1])
+def test_occlusion_changes_the_batches_and_resumes_exactly(demos, tmp_path, monkeypatch, prefetch):
+    config = dict(demos=str(demos), evidence="none", steps=6, batch_size=4, checkpoint_every=2, warmup_steps=2,
+                  prefetch=prefetch, **TINY)
+    plain = run(TrainSFTConfig(out=str(tmp_path / "plain"), **config), progress=False)
+    occluded = dict(config, occlude_target=0.5)
+    reference = run(TrainSFTConfig(out=str(tmp_path / "reference"), **occluded), progress=False)
+    a, b = _state(plain["policy"]), _state(reference["policy"])
+    assert not all(torch.equal(a[k], b[k]) for k in a)  # the occluded images reach the policy
+    # the draws come from the sampler's generator (prefetch 0) or the saved augmentation generator (prefetch 1)
+    _interrupt_at_fifth_step(monkeypatch, TrainSFTConfig(out=str(tmp_path / "resumed"), **occluded))
+    resumed = run(TrainSFTConfig(out=str(tmp_path / "resumed"), **occluded), progress=False)
+    assert resumed["start_step"] == 4
+    a, b = _state(reference["policy"]), _state(resumed["policy"])
+    assert all(torch.equal(a[k], b[k]) for k in a)
