@@ -7,6 +7,10 @@ policy's own annotation settings, and the first action chunk compared (:func:`ta
 prints ``pairs``, ``follow`` (least-squares slope of the policy's translation change on the expert's; 1 = moves as
 the expert would, 0 = ignores the caption), ``toward`` (fraction of pairs moved toward the described place),
 ``response`` and ``expert_shift`` (mean translation change, action units) as JSON.
+
+``--occlude``: the probe with the target object painted over in every probed image
+(:class:`talker_rl.data.OccludeTarget`, margin ``--occlude-margin``): where the image no longer shows the object,
+only the caption can move the chunk (the condition ``train-sft --occlude-target`` trains on).
 """
 from __future__ import annotations
 
@@ -19,6 +23,8 @@ def main() -> None:
     parser.add_argument("policy")
     parser.add_argument("demos")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--occlude", action="store_true", help="paint the target over in every probed image")
+    parser.add_argument("--occlude-margin", type=int, default=2)
     args = parser.parse_args()
 
     import torch
@@ -35,7 +41,16 @@ def main() -> None:
     policy = loaded["policy"]
     data = make_sft_buffer(args.demos, chunk_size=policy.chunk_size, action_tokenizer=policy.action_tokenizer,
                            batch_size=1, captions="demos")
-    result = counterfactual_probe(policy, episode_steps(data), annotation)
+    steps = episode_steps(data)
+    if args.occlude:
+        from talker_rl import schema
+        from talker_rl.data import OccludeTarget
+        from talker_rl.transforms import InstructionParser
+
+        # only the image changes: the queries the parser writes stay out of the probed rows
+        hidden = OccludeTarget(1.0, margin=args.occlude_margin)(InstructionParser()(steps.clone()))
+        steps.set(schema.IMAGE_KEY, hidden.get(schema.IMAGE_KEY))
+    result = counterfactual_probe(policy, steps, annotation)
     print(json.dumps({key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()}))
 
 
