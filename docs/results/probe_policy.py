@@ -9,7 +9,7 @@ the expert would, 0 = ignores the caption), ``toward`` (fraction of pairs moved 
 ``response`` and ``expert_shift`` (mean translation change, action units) as JSON.
 
 ``--occlude``: the probe with the target object painted over in every probed image
-(:class:`talker_rl.data.OccludeTarget`, margin ``--occlude-margin``): where the image no longer shows the object,
+(:class:`talker_rl.data.OccludeTarget`, margin ``--occlude-margin``, fill ``--occlude-fill``): where the image no longer shows the object,
 only the caption can move the chunk (the condition ``train-sft --occlude-target`` trains on).
 """
 from __future__ import annotations
@@ -25,6 +25,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--occlude", action="store_true", help="paint the target over in every probed image")
     parser.add_argument("--occlude-margin", type=int, default=2)
+    parser.add_argument("--occlude-fill", choices=["median", "interpolate"], default="median")
     args = parser.parse_args()
 
     import torch
@@ -48,7 +49,7 @@ def main() -> None:
         from talker_rl.transforms import InstructionParser
 
         # only the image changes: the queries the parser writes stay out of the probed rows
-        hidden = OccludeTarget(1.0, margin=args.occlude_margin)(InstructionParser()(steps.clone()))
+        hidden = OccludeTarget(1.0, margin=args.occlude_margin, fill=args.occlude_fill)(InstructionParser()(steps.clone()))
         steps.set(schema.IMAGE_KEY, hidden.get(schema.IMAGE_KEY))
     result = counterfactual_probe(policy, steps, annotation)
     print(json.dumps({key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()}))

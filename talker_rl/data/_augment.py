@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -139,8 +141,13 @@ class OccludeTarget(Transform):
 
     For each sample, with probability ``prob``, the pixels of the named object's
     instance mask, grown by ``margin`` pixels (a square dilation), are painted
-    over with the image's per-channel median colour (at these image sizes
-    mostly the table), so that the image no longer shows where the object is.
+    over, so that the image no longer shows where the object is: with
+    ``fill="median"`` in the image's per-channel median colour (at these image
+    sizes mostly the table; a flat patch on a shaded table still shows where
+    it is), with ``fill="interpolate"`` each masked run of a row linearly
+    interpolated between the unmasked pixels left and right of it (the
+    border pixel repeated at the image's edge), which follows the table's
+    shading.
     A policy that must still act on such samples has to take the object's
     position from elsewhere: from the caption, whose pixel numbers were written
     from the unoccluded frame. It is meant for SFT samples of demos that store
@@ -160,6 +167,8 @@ class OccludeTarget(Transform):
 
     Keyword Args:
         margin (int): pixels added around the mask on each side. Default 2.
+        fill (Literal["median", "interpolate"]): how the pixels are painted
+            (above). Default ``"median"``.
         slot (int): the query slot of the named object. Default 0 (the
             instruction's target).
         seed (int | None): seed of the own generator. Default 0.
@@ -172,7 +181,7 @@ class OccludeTarget(Transform):
 
     Raises:
         ValueError: for ``prob`` outside ``[0, 1]``, a negative ``margin`` or
-            ``slot``; at call time, for an image that is not ``[*B, 3, H, W]``
+            ``slot``, an unknown ``fill``; at call time, for an image that is not ``[*B, 3, H, W]``
             or a segmentation of another height and width.
         KeyError: at call time, when the image, segmentation, object ids,
             names or queries are missing (naming the key and the fix).
@@ -198,6 +207,7 @@ class OccludeTarget(Transform):
         prob: float = 0.5,
         *,
         margin: int = 2,
+        fill: Literal["median", "interpolate"] = "median",
         slot: int = 0,
         seed: int | None = 0,
         generator: torch.Generator | None = None,
@@ -213,8 +223,10 @@ class OccludeTarget(Transform):
             raise ValueError(f"margin must be >= 0 pixels, got {margin}.")
         if int(slot) < 0:
             raise ValueError(f"slot must be >= 0 (a query slot of InstructionParser), got {slot}.")
+        if fill not in ("median", "interpolate"):
+            raise ValueError(f"Unknown fill {fill!r}. Available: ['median', 'interpolate'].")
         super().__init__(in_keys=[image_key], out_keys=[image_key])
-        self.prob, self.margin, self.slot = float(prob), int(margin), int(slot)
+        self.prob, self.margin, self.slot, self.fill = float(prob), int(margin), int(slot), fill
         self.image_key, self.segmentation_key = image_key, segmentation_key
         self.object_ids_key, self.object_names_key, self.queries_key = object_ids_key, object_names_key, queries_key
         if generator is not None:
@@ -278,8 +290,11 @@ class OccludeTarget(Transform):
                 size = 2 * self.margin + 1
                 grown = F.max_pool2d(mask[None, None].float(), size, stride=1, padding=self.margin)
                 mask = grown[0, 0] > 0
-            fill = flat[row].reshape(3, -1).median(dim=1).values  # the lower median per channel
-            flat[row] = torch.where(mask, fill[:, None, None], flat[row])
+            if self.fill == "median":
+                colour = flat[row].reshape(3, -1).median(dim=1).values  # the lower median per channel
+                flat[row] = torch.where(mask, colour[:, None, None], flat[row])
+            else:
+                flat[row] = _interpolate_rows(flat[row], mask)
         next_tensordict.set(self.image_key, flat.reshape(image.shape))
         return next_tensordict
 
@@ -290,4 +305,22 @@ class OccludeTarget(Transform):
         return self._call(tensordict_reset)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(prob={self.prob}, margin={self.margin}, slot={self.slot})"
+        return f"{type(self).__name__}(prob={self.prob}, margin={self.margin}, fill={self.fill!r}, slot={self.slot})"
+
+
+def _interpolate_rows(image: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``image`` ``[C, H, W]`` uint8 with every masked run of each row linearly interpolated between the
+    unmasked pixels on its left and right (``np.interp``: the nearest unmasked pixel repeated past the
+    row's last one); rows masked whole are left as they are."""
+    out = image.numpy().copy()
+    keep = ~mask.numpy()
+    columns = np.arange(image.shape[-1])
+    for r in np.flatnonzero(~keep.all(1)):
+        known = keep[r]
+        if not known.any():
+            continue
+        hidden = columns[~known]
+        for c in range(out.shape[0]):
+            values = np.interp(hidden, columns[known], out[c, r, known].astype(np.float64))
+            out[c, r, hidden] = np.rint(values).astype(np.uint8)
+    return torch.from_numpy(out)

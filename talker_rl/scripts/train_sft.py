@@ -130,6 +130,8 @@ class TrainSFTConfig:
     """fraction of the samples whose named object is painted over in the image (its segmentation mask grown by --occlude-margin, filled with the image's median colour): the policy must take its position from the caption there; demos with segmentation; 0: off"""
     occlude_margin: int = 2
     """pixels added around the object's mask by --occlude-target"""
+    occlude_fill: Literal["median", "interpolate"] = "median"
+    """how --occlude-target paints: the image's median colour, or each row interpolated across the mask (follows the table's shading)"""
     scheme: Literal["inject-action-only", "inject-supervise-text", "generate"] = "inject-action-only"
     """supervision scheme: (c) inject-action-only, (b) inject-supervise-text, (a) generate (Gen-CoT)"""
     out: str = ""
@@ -276,6 +278,8 @@ class TrainSFTConfig:
             )
         if self.occlude_margin < 0:
             raise ValueError(f"occlude_margin must be >= 0 pixels, got {self.occlude_margin}.")
+        if self.occlude_fill not in ("median", "interpolate"):
+            raise ValueError(f"Unknown occlude_fill {self.occlude_fill!r}. Available: ['median', 'interpolate'].")
         if self.action_high <= self.action_low:
             raise ValueError(f"action_high ({self.action_high}) must be > action_low ({self.action_low}).")
         from talker_rl.modules import parse_dims
@@ -403,7 +407,8 @@ def _target_transforms(config: TrainSFTConfig, generator: torch.Generator) -> li
     if config.target_coef > 0:
         out.append(ObjectDetection(SegmentationOracle()))
     if config.occlude_target > 0:
-        out.append(OccludeTarget(config.occlude_target, margin=config.occlude_margin, generator=generator))
+        out.append(OccludeTarget(config.occlude_target, margin=config.occlude_margin, fill=config.occlude_fill,
+                                 generator=generator))
     return out
 
 

@@ -49,6 +49,27 @@ def test_paints_the_named_objects_mask_grown_by_the_margin_with_the_median():
     assert (plate != before).any(1)[0].nonzero().tolist() == [[5, 5], [5, 6], [6, 5], [6, 6]]
 
 
+def test_interpolate_fill_follows_each_rows_shading():
+    td = _scene()
+    # a horizontal ramp 0, 10, ..., 70 per row (channel c adds c): the interpolated cube pixels continue it
+    ramp = (torch.arange(8) * 10).view(1, 1, 1, 8) + torch.arange(3).view(1, 3, 1, 1)
+    image = ramp.expand(1, 3, 8, 8).clone()
+    image[..., 1:3, 1:3] = 200
+    td.set(schema.IMAGE_KEY, image.to(torch.uint8))
+    out = OccludeTarget(1.0, margin=0, fill="interpolate")(td.clone())[schema.IMAGE_KEY]
+    assert torch.equal(out, ramp.expand(1, 3, 8, 8).to(torch.uint8))
+    # a run at the left edge repeats its right neighbour; rows without mask are untouched
+    td[schema.SEGMENTATION_KEY][..., 4, 0:2] = 7
+    image = out.clone()
+    image[..., 4, 0:2] = 250
+    td.set(schema.IMAGE_KEY, image)
+    edge = OccludeTarget(1.0, margin=0, fill="interpolate")(td.clone())[schema.IMAGE_KEY]
+    assert edge[0, :, 4, 0:2].tolist() == [[20, 20], [21, 21], [22, 22]]
+    assert torch.equal(edge[0, :, 5:], image[0, :, 5:])
+    with pytest.raises(ValueError, match="Unknown fill 'blur'"):
+        OccludeTarget(0.5, fill="blur")
+
+
 def test_probability_and_determinism():
     td = _scene(400)
     before = td[schema.IMAGE_KEY].clone()
@@ -94,6 +115,8 @@ def test_errors():
         TrainSFTConfig(demos="x", occlude_target=2.0)
     with pytest.raises(ValueError, match="occlude_margin must be >= 0"):
         TrainSFTConfig(demos="x", occlude_target=0.5, occlude_margin=-2)
+    with pytest.raises(ValueError, match="Unknown occlude_fill 'zeros'"):
+        TrainSFTConfig(demos="x", occlude_target=0.5, occlude_fill="zeros")
 
 
 @pytest.fixture(scope="module")
