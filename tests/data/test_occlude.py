@@ -92,6 +92,20 @@ def test_abstains_where_the_object_is_unknown_or_out_of_view():
         assert torch.equal(OccludeTarget(1.0)(td)[schema.IMAGE_KEY], before)
 
 
+def test_replay_buffer_and_compose_leave_the_storage_untouched():
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.envs.transforms import Compose
+
+    data = _scene(6)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(6), batch_size=4)
+    buffer.append_transform(Compose(OccludeTarget(1.0, margin=0)))
+    buffer.extend(data)
+    sample = buffer.sample()
+    # every sampled row has its cube painted with the background colour; the stored rows keep theirs
+    assert (sample[schema.IMAGE_KEY][..., 1:3, 1:3] == torch.tensor([10, 11, 12]).view(1, 3, 1, 1)).all()
+    assert (buffer.storage[:][schema.IMAGE_KEY][..., 1:3, 1:3] == 200).all()
+
+
 def test_errors():
     with pytest.raises(ValueError, match="prob must be in"):
         OccludeTarget(1.5)
