@@ -41,3 +41,22 @@ def reach_right(monkeypatch):
     from talker_rl.scripts import train_grpo
 
     monkeypatch.setattr(train_grpo, "_BaseEnv", _ReachRightFactory)
+
+
+@pytest.fixture
+def strip_segmentation():
+    """``strip(demos, out)``: a copy of the demo directory ``demos`` at ``out`` without the segmentation
+    (root and ``next``), as demos from a source without one; returns ``out``."""
+    from talker_rl import schema
+    from talker_rl.data import DemoWriter, load_episode, read_manifest
+
+    def strip(demos, out):
+        writer = DemoWriter(out, env_name="testing:point", seed=0)
+        for record in read_manifest(demos)["episodes"]:
+            episode = load_episode(demos, record["index"])
+            writer.write_episode(record["index"], episode.exclude("episode", schema.SEGMENTATION_KEY,
+                                                                  ("next", *schema.SEGMENTATION_KEY)))
+        writer.consolidate()
+        return out
+
+    return strip

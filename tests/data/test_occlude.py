@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 
 from talker_rl import schema
-from talker_rl.data import DemoWriter, OccludeTarget, load_demos, load_episode, read_manifest
+from talker_rl.data import OccludeTarget, load_demos
 from talker_rl.scripts.collect import CollectConfig, collect
 from talker_rl.scripts.train_sft import TrainSFTConfig, _target_transforms, run
 
@@ -158,20 +158,14 @@ def test_train_sft_hides_the_cube_in_sampled_demo_rows(point_demos):
         assert (colours == colours[:, :1]).all()
 
 
-def test_train_sft_records_the_option_and_refuses_demos_without_segmentation(point_demos, tmp_path):
+def test_train_sft_records_the_option_and_refuses_demos_without_segmentation(point_demos, tmp_path, strip_segmentation):
     summary = run(TrainSFTConfig(demos=str(point_demos), evidence="none", out=str(tmp_path / "run"), steps=3,
                                  batch_size=4, warmup_steps=1, log_every=1, checkpoint_every=1000, occlude_target=0.5,
                                  logger="none", hidden_size=16, num_layers=1, num_heads=2, prefetch=0),
                   progress=False)
     assert summary["steps"] == 3
     assert json.loads((tmp_path / "run" / "train_config.json").read_text())["occlude_target"] == 0.5
-    blind = tmp_path / "blind"
-    writer = DemoWriter(blind, env_name="testing:point", seed=0)
-    for record in read_manifest(point_demos)["episodes"]:
-        episode = load_episode(point_demos, record["index"])
-        writer.write_episode(record["index"], episode.exclude("episode", schema.SEGMENTATION_KEY,
-                                                              ("next", *schema.SEGMENTATION_KEY)))
-    writer.consolidate()
+    blind = strip_segmentation(point_demos, tmp_path / "blind")
     with pytest.raises(ValueError, match="--occlude-target 0.5 finds the named object in the demos"):
         run(TrainSFTConfig(demos=str(blind), evidence="none", out=str(tmp_path / "b"), steps=1, occlude_target=0.5,
                            logger="none"), progress=False)

@@ -9,7 +9,7 @@ from tensordict import NonTensorStack, TensorDict
 from tensordict.nn import TensorDictModule
 
 from talker_rl import schema
-from talker_rl.data import DemoWriter, load_demos, load_episode, read_manifest
+from talker_rl.data import load_demos
 from talker_rl.distributed import token_counts
 from talker_rl.modules import InContextVLA, PromptTransform
 from talker_rl.objectives import MaskedBCLoss
@@ -198,16 +198,10 @@ def test_train_sft_target_coef_learns_to_locate(point_demos, tmp_path):
     assert first > 4.0 and last < first / 2, (first, last)
 
 
-def test_train_sft_target_coef_errors(point_demos, tmp_path):
+def test_train_sft_target_coef_errors(point_demos, tmp_path, strip_segmentation):
     with pytest.raises(ValueError, match="target_coef must be >= 0"):
         TrainSFTConfig(demos=str(point_demos), target_coef=-0.5)
-    blind = tmp_path / "blind"
-    writer = DemoWriter(blind, env_name="testing:point", seed=0)
-    for record in read_manifest(point_demos)["episodes"]:
-        episode = load_episode(point_demos, record["index"])
-        writer.write_episode(record["index"], episode.exclude("episode", schema.SEGMENTATION_KEY,
-                                                              ("next", *schema.SEGMENTATION_KEY)))
-    writer.consolidate()
+    blind = strip_segmentation(point_demos, tmp_path / "blind")
     with pytest.raises(ValueError, match="--target-coef 1.0 labels the named object's pixel with the oracle detector"):
         run(TrainSFTConfig(demos=str(blind), evidence="none", out=str(tmp_path / "run"), steps=2, target_coef=1.0,
                            logger="none", hidden_size=32, num_layers=1, num_heads=2, threads=1), progress=False)
