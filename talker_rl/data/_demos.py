@@ -112,39 +112,6 @@ def _flatten(nested) -> list[str]:
     return [item for part in nested for item in _flatten(part)]
 
 
-def _encode_strings(data: TensorDictBase) -> tuple[TensorDictBase, dict[str, list[str]]]:
-    """Replace every string leaf of ``data`` by int64 codes; return the vocabularies.
-
-    A column and its ``("next", ...)`` twin share one vocabulary, so that equal
-    strings get equal codes (and the twin can be rebuilt from the next row).
-    """
-    string_keys = [
-        key for key in data.keys(include_nested=True, leaves_only=False)
-        if is_non_tensor(data.get(key))
-    ]
-    flats: dict[str, list[str]] = {}
-    shapes: dict[str, tuple[int, ...]] = {}
-    for key in string_keys:
-        value = data.get(key)
-        shape = tuple(value.batch_size)
-        flat = _flatten(value.tolist()) if hasattr(value, "tolist") else [value.data]
-        if len(flat) == 1 and len(shape) and shape[0] > 1:  # a NonTensorData broadcast over steps
-            flat = flat * int(torch.Size(shape).numel())
-        flats[_path(key)] = flat
-        shapes[_path(key)] = shape
-    vocabularies: dict[str, list[str]] = {}
-    for name, flat in flats.items():
-        twin = name[len("next/"):] if name.startswith("next/") else "next/" + name
-        vocabularies[name] = sorted(set(flat) | set(flats.get(twin, ())))
-    for key in string_keys:
-        name = _path(key)
-        index = {text: i for i, text in enumerate(vocabularies[name])}
-        codes = torch.tensor([index[text] for text in flats[name]], dtype=torch.int64)
-        data = data.exclude(key)
-        data.set(_code_key(key), codes.reshape(shapes[name]))
-    return data, vocabularies
-
-
 class DecodeStrings(Transform):
     """Turn the int64 string codes of a demo storage back into strings.
 
@@ -289,83 +256,179 @@ def _episode_runs(episode: torch.Tensor) -> list[list[int]]:
     return runs
 
 
-def _compact(data: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase, dict]:
-    """Split rollout rows ``[N]`` (strings already encoded) into a block's rows, final and layout."""
+def _twin(name: str) -> str:
+    return name[len("next/"):] if name.startswith("next/") else "next/" + name
+
+
+def _string_columns(data: TensorDictBase) -> dict[NestedKey, tuple[list[str], tuple[int, ...]]]:
+    """``{key: (strings, shape)}`` of every string leaf of ``data``, flattened in row-major order."""
+    columns = {}
+    for key in data.keys(include_nested=True, leaves_only=False):
+        value = data.get(key)
+        if not is_non_tensor(value):
+            continue
+        shape = tuple(value.batch_size)
+        flat = _flatten(value.tolist()) if hasattr(value, "tolist") else [value.data]
+        if len(flat) == 1 and len(shape) and shape[0] > 1:  # a NonTensorData broadcast over steps
+            flat = flat * int(torch.Size(shape).numel())
+        columns[key] = (flat, shape)
+    return columns
+
+
+def _encode_strings(data: TensorDictBase, vocabularies: Mapping[str, Sequence[str]]) -> TensorDictBase:
+    """Replace every string leaf of ``data`` by int64 codes into ``vocabularies`` (``{"key/path": [...]}``)."""
+    for key, (flat, shape) in _string_columns(data).items():
+        index = {text: i for i, text in enumerate(vocabularies[_path(key)])}
+        codes = torch.tensor([index[text] for text in flat], dtype=torch.int64)
+        data = data.exclude(key)
+        data.set(_code_key(key), codes.reshape(shape))
+    return data
+
+
+def _last_rows(data: TensorDictBase) -> torch.Tensor:
+    """Bool ``[N]``: the rows that end an episode (the episode column changes after them, or the data ends)."""
     episode = torch.as_tensor(data.get(EPISODE_KEY)).reshape(-1)
     last = torch.ones(episode.shape[0], dtype=torch.bool)
     last[:-1] = episode[1:] != episode[:-1]
-    inner = ~last[:-1]  # rows whose successor is the next step of the same episode
-    leaves = {_key_tuple(k) for k in data.keys(include_nested=True, leaves_only=True)}
-    pairs: list[tuple[tuple[str, ...], tuple[str, ...]]] = []
-    for key in sorted(leaves):
-        if key[0] == "next" and len(key) > 1:
-            root = key[1:]
-        elif key[0] == _CODES_KEY and key[1].startswith("next/"):
-            root = (_CODES_KEY, key[1][len("next/"):])
-        else:
-            continue
-        if root not in leaves:
-            continue
-        value, twin = data.get(key), data.get(root)
-        if not (isinstance(value, torch.Tensor) and isinstance(twin, torch.Tensor)):
-            continue
-        if value.shape != twin.shape or value.dtype != twin.dtype:
-            continue
-        # exact equality (NaN never equals itself: such columns are kept whole)
-        if torch.equal(value[:-1][inner], twin[1:][inner]):
-            pairs.append((key, root))
-    # the left-out entries at each episode's last step, under their twin's key
-    ends = data[last]
-    final = TensorDict(batch_size=ends.batch_size)
-    for key, root in pairs:
-        final.set(root, ends.get(key))
-    rows = data.exclude(*[key for key, _ in pairs])
-    dtypes: dict[str, str] = {}
-    final_keys = {_key_tuple(k) for k in final.keys(include_nested=True, leaves_only=True)}
-    for key in sorted(_key_tuple(k) for k in rows.keys(include_nested=True, leaves_only=True)):
-        value = rows.get(key)
-        if (
-            not isinstance(value, torch.Tensor)
-            or value.dtype not in _INT_DTYPES
-            or value.ndim < 2
-            or value[0].numel() < _COMPACT_MIN_VALUES
-        ):
-            continue
-        parts = [value] + ([final.get(key)] if key in final_keys else [])
-        parts = [part for part in parts if part.numel()]
-        if not parts:
-            continue
-        low = min(int(part.min()) for part in parts)
-        high = max(int(part.max()) for part in parts)
-        small = next(
-            d for d in _INT_DTYPES if torch.iinfo(d).min <= low and high <= torch.iinfo(d).max
-        )
-        if small == value.dtype:
-            continue
-        dtypes[_path(key)] = str(value.dtype).removeprefix("torch.")
-        rows.set(key, value.to(small))
-        if key in final_keys:
-            final.set(key, final.get(key).to(small))
-    for key, root in pairs:
-        if _path(root) in dtypes:
-            dtypes[_path(key)] = dtypes[_path(root)]
-    layout = {
-        "next_keys": [[list(key), list(root)] for key, root in pairs],
-        "dtypes": dtypes,
-        "episodes": _episode_runs(episode),
-    }
-    return rows, final, layout
+    return last
+
+
+def _next_twin(key: tuple[str, ...]) -> tuple[str, ...] | None:
+    """The root key a ``("next", ...)`` leaf (or the code column of one) may repeat, else ``None``."""
+    if key[0] == "next" and len(key) > 1:
+        return key[1:]
+    if key[0] == _CODES_KEY and key[1].startswith("next/"):
+        return (_CODES_KEY, key[1][len("next/"):])
+    return None
+
+
+def _compactable(value) -> bool:
+    return (
+        isinstance(value, torch.Tensor)
+        and value.dtype in _INT_DTYPES
+        and value.ndim >= 2
+        and value[0].numel() >= _COMPACT_MIN_VALUES
+    )
 
 
 def _write_block(path: Path, data: TensorDictBase) -> None:
     """Write rollout rows ``[N]`` (with ``EPISODE_KEY``) as a block at ``path``."""
-    data, vocabularies = _encode_strings(data)
-    rows, final, layout = _compact(data)
+    _write_chunks(path, lambda: iter((data,)))
+
+
+def _write_chunks(path: Path, chunks: Callable[[], Iterator[TensorDictBase]]) -> int:
+    """Write the rows of ``chunks()`` (each ``[n]``, ending on an episode's last step) as one block at ``path``.
+
+    The block equals that of :func:`_write_block` on the chunks' concatenation,
+    but holds one chunk in memory at a time: ``chunks`` is called three times
+    (the strings; which ``("next", ...)`` columns repeat their twin and the range
+    of every integer column; the writing into the memory-mapped block). Returns
+    the number of rows written.
+
+    Raises:
+        ValueError: when the chunks do not hold the same keys.
+    """
+    # 1. the vocabularies (a column and its ("next", ...) twin share one) and the sizes
+    strings: dict[str, set[str]] = {}
+    num_rows = num_episodes = 0
+    episodes = []
+    for chunk in chunks():
+        for key, (flat, _) in _string_columns(chunk).items():
+            strings.setdefault(_path(key), set()).update(flat)
+        num_rows += chunk.shape[0]
+        num_episodes += int(_last_rows(chunk).sum())
+        episodes.append(torch.as_tensor(chunk.get(EPISODE_KEY)).reshape(-1))
+    vocabularies = {name: sorted(words | strings.get(_twin(name), set())) for name, words in strings.items()}
+    # 2. the ("next", key) columns equal to key one row later within every episode, and the integer ranges
+    leaves: set[tuple[str, ...]] | None = None
+    repeats: dict[tuple[tuple[str, ...], tuple[str, ...]], bool] = {}
+    row_range: dict[tuple[str, ...], tuple[int, int]] = {}
+    last_range: dict[tuple[str, ...], tuple[int, int]] = {}
+    leaf_dtypes: dict[tuple[str, ...], torch.dtype] = {}
+    for chunk in chunks():
+        data = _encode_strings(chunk, vocabularies)
+        chunk_leaves = {_key_tuple(k) for k in data.keys(include_nested=True, leaves_only=True)}
+        if leaves is None:
+            leaves = chunk_leaves
+        elif chunk_leaves != leaves:
+            first = int(torch.as_tensor(chunk.get(EPISODE_KEY)).reshape(-1)[0])
+            raise ValueError(
+                f"every episode of a block must hold the same keys: episode {first} has "
+                f"{sorted(chunk_leaves - leaves)} more and {sorted(leaves - chunk_leaves)} fewer than "
+                f"episode {int(episodes[0][0])}."
+            )
+        last = _last_rows(data)
+        inner = ~last[:-1]  # rows whose successor is the next step of the same episode
+        for key in sorted(leaves):
+            root = _next_twin(key)
+            if root is None or root not in leaves:
+                continue
+            value, twin = data.get(key), data.get(root)
+            # exact equality (NaN never equals itself: such columns are kept whole)
+            repeats[key, root] = repeats.get((key, root), True) and (
+                isinstance(value, torch.Tensor) and isinstance(twin, torch.Tensor)
+                and value.shape == twin.shape and value.dtype == twin.dtype
+                and torch.equal(value[:-1][inner], twin[1:][inner])
+            )
+        for key in leaves:
+            value = data.get(key)
+            if not _compactable(value):
+                continue
+            leaf_dtypes[key] = value.dtype
+            for ranges, part in ((row_range, value), (last_range, value[last])):
+                low, high = int(part.min()), int(part.max())
+                if key in ranges:
+                    low, high = min(low, ranges[key][0]), max(high, ranges[key][1])
+                ranges[key] = (low, high)
+    pairs = [pair for pair in sorted(repeats) if repeats[pair]]
+    paired = {key for key, _ in pairs}
+    # the smallest integer dtype holding each compactable row column (and its final entries)
+    small: dict[tuple[str, ...], torch.dtype] = {}
+    dtypes: dict[str, str] = {}
+    for key in sorted(leaves - paired):
+        if key not in row_range:
+            continue
+        low, high = row_range[key]
+        twin = next((k for k, root in pairs if root == key), None)
+        if twin is not None:
+            low, high = min(low, last_range[twin][0]), max(high, last_range[twin][1])
+        dtype = next(d for d in _INT_DTYPES if torch.iinfo(d).min <= low and high <= torch.iinfo(d).max)
+        if dtype != leaf_dtypes[key]:
+            small[key] = dtype
+            dtypes[_path(key)] = str(leaf_dtypes[key]).removeprefix("torch.")
+    for key, root in pairs:
+        if _path(root) in dtypes:
+            dtypes[_path(key)] = dtypes[_path(root)]
+    # 3. each chunk's rows and final entries written in place into the memory-mapped block
     path.mkdir(parents=True, exist_ok=True)
-    rows.memmap(prefix=path / _ROWS)
-    final.memmap(prefix=path / _FINAL)
-    layout["strings"] = vocabularies
+    roots = {root for _, root in pairs}
+    rows_block = final_block = None
+    row = episode = 0
+    for chunk in chunks():
+        data = _encode_strings(chunk, vocabularies)
+        ends = data[_last_rows(data)]
+        final = TensorDict(batch_size=ends.batch_size)
+        for key, root in pairs:
+            final.set(root, ends.get(key))
+        rows = data.exclude(*paired)
+        for key, dtype in small.items():
+            rows.set(key, rows.get(key).to(dtype))
+            if key in roots:
+                final.set(key, final.get(key).to(dtype))
+        if rows_block is None:
+            rows_block = rows[:1].expand(num_rows).memmap_like(prefix=path / _ROWS)
+            final_block = final[:1].expand(num_episodes).memmap_like(prefix=path / _FINAL)
+        rows_block[row:row + rows.shape[0]] = rows
+        final_block[episode:episode + final.shape[0]] = final
+        row, episode = row + rows.shape[0], episode + final.shape[0]
+    layout = {
+        "next_keys": [[list(key), list(root)] for key, root in pairs],
+        "dtypes": dtypes,
+        "episodes": _episode_runs(torch.cat(episodes)),
+        "strings": vocabularies,
+    }
     (path / _BLOCK).write_text(json.dumps(layout))
+    return num_rows
 
 
 def check_memmap_sizes(prefix: str | Path) -> int:
@@ -655,7 +718,9 @@ class DemoWriter:
 
         The new storage is written beside the old one and swapped in, then the
         episodes' own copies are removed: an interrupted consolidation leaves
-        every episode readable, and running it again finishes it.
+        every episode readable, and running it again finishes it. Episodes are
+        read one at a time (three times: strings, column ranges, writing), so
+        memory holds one episode, not the dataset.
 
         Raises:
             ValueError: when ``root`` holds no complete episode.
@@ -668,11 +733,12 @@ class DemoWriter:
         if not pending and _stored_episodes(storage) == indices:
             self._write_manifest(storage_episodes=indices)
             return sum(r.steps for r in self.records())
-        data = torch.cat([load_episode(self.root, i).to_tensordict() for i in indices], dim=0)
         new, old = self.root / (_STORAGE + ".new"), self.root / (_STORAGE + ".old")
         if new.exists():
             shutil.rmtree(new)
-        _write_block(new, data)
+        # one episode in memory at a time (their concatenation would not fit for long tasks)
+        reader = _EpisodeReader(self.root)
+        steps = _write_chunks(new, lambda: (reader(index) for index in indices))
         if storage.exists():
             storage.rename(old)
         new.rename(storage)
@@ -680,7 +746,7 @@ class DemoWriter:
         shutil.rmtree(old, ignore_errors=True)
         for index in pending:
             _drop_data(_episode_dir(self.root, index))
-        return data.shape[0]
+        return steps
 
 
 def _stored_episodes(storage: Path) -> list[int] | None:

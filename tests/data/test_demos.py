@@ -310,3 +310,80 @@ def test_a_consolidation_killed_while_dropping_steps_leaves_readable_demos(tmp_p
     assert writer.completed() == [0, 1]
     after = load_demos(tmp_path)[:].exclude("_string_codes").to_tensordict()
     assert (after == before).all()
+
+
+# -- consolidation streams: one episode in memory at a time, the same block as their concatenation ------------
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(Path(root).rglob("*")) if p.is_file()}
+
+
+def _with_episode(rollouts):
+    return [r.clone().set("episode", torch.full((r.shape[0],), i)) for i, r in enumerate(rollouts)]
+
+
+def test_chunked_block_equals_the_block_of_the_concatenation_byte_for_byte(tmp_path):
+    from talker_rl.data._demos import _write_block, _write_chunks
+
+    rollouts = _with_episode(_rollouts(steps=(5, 3, 4, 2)))
+    # a ("next", ...) column that repeats its twin in every episode but the third: kept whole, as in one piece
+    for r in rollouts:
+        r.set("level", torch.arange(r.shape[0]).float().unsqueeze(-1))
+        r.set(("next", "level"), torch.arange(1, r.shape[0] + 1).float().unsqueeze(-1))
+    rollouts[2]["next", "level"][0] += 0.5
+    # the segmentation's final entry of the last episode alone needs int16: the range covers the final entries
+    rollouts[3]["next", *schema.SEGMENTATION_KEY][-1, 0, 0, 0] = 300
+    _write_block(tmp_path / "whole", torch.cat(rollouts))
+    assert _write_chunks(tmp_path / "chunks", lambda: iter(rollouts)) == 14
+    whole, chunks = _files(tmp_path / "whole"), _files(tmp_path / "chunks")
+    assert len(whole) > 20 and whole.keys() == chunks.keys()
+    assert [name for name in whole if whole[name] != chunks[name]] == []
+    layout = json.loads(whole[Path("block.json")])
+    assert ["next", "level"] not in [key for key, _ in layout["next_keys"]]
+    assert ["next", "observation", "state"] in [key for key, _ in layout["next_keys"]]
+    assert layout["dtypes"]["observation/segmentation"] == "int64"
+    from tensordict import TensorDict
+
+    assert TensorDict.load_memmap(tmp_path / "chunks" / "rows").get(schema.SEGMENTATION_KEY).dtype == torch.int16
+    # every caption of every episode is in the one vocabulary, which the ("next", caption)-less column owns
+    assert set(layout["strings"]["caption"]) == {str(c) for r in rollouts for c in r[schema.CAPTION_KEY]}
+
+
+def test_chunks_with_other_keys_are_refused(tmp_path):
+    from talker_rl.data._demos import _write_chunks
+
+    first, second = _with_episode(_rollouts(steps=(3, 2)))
+    second.set("extra", torch.zeros(2))
+    with pytest.raises(ValueError, match=r"every episode of a block must hold the same keys: episode 1 has "
+                                         r"\[\('extra',\)\] more and \[\] fewer than episode 0"):
+        _write_chunks(tmp_path / "block", lambda: iter((first, second)))
+
+
+def test_consolidation_holds_at_most_two_episodes_at_a_time(tmp_path, monkeypatch):
+    import gc
+    import weakref
+
+    import talker_rl.data._demos as demos
+
+    rollouts = _rollouts(steps=(4, 3, 5, 2, 3))
+    writer = DemoWriter(tmp_path, env_name="testing:point", seed=0)
+    for i, rollout in enumerate(rollouts):
+        writer.write_episode(i, rollout)
+    episodes, peak = [], [0]
+    reader_call = demos._EpisodeReader.__call__
+
+    def tracked(self, index):
+        gc.collect()
+        peak[0] = max(peak[0], sum(ref() is not None for ref in episodes))
+        episode = reader_call(self, index)
+        episodes.append(weakref.ref(episode))
+        return episode
+
+    monkeypatch.setattr(demos._EpisodeReader, "__call__", tracked)
+    assert writer.consolidate() == 17
+    # read three times (strings, ranges, writing), and when the next one is read only the one before it is alive
+    assert len(episodes) == 15 and peak[0] == 1
+    monkeypatch.undo()
+    for i, rollout in enumerate(rollouts):
+        _assert_same(rollout, load_episode(tmp_path, i))
