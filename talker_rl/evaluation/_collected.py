@@ -270,9 +270,10 @@ class _EvalTransforms:
     """Picklable builder of a worker's transforms after the seed schedule: the stack of ``make_eval_env``."""
 
     def __init__(self, evidence_config: dict | None, instructions: str, wait_steps: int,
-                 ensemble: tuple[int, float] | None) -> None:
+                 ensemble: tuple[int, float] | None, occlude: dict | None = None) -> None:
         self.evidence_config = evidence_config
         self.instructions = instructions
+        self.occlude = occlude
         self.wait_steps = int(wait_steps)
         self.ensemble = ensemble
 
@@ -282,8 +283,8 @@ class _EvalTransforms:
         from talker_rl.evaluation._evaluate import _worker_transforms
         from talker_rl.transforms import ChunkExecution
 
-        # the evidence (and held-out instructions) exactly as evaluate() builds them
-        parts = _worker_transforms(self.evidence_config, self.instructions)
+        # the evidence (held-out instructions, occlusion) exactly as evaluate() builds them
+        parts = _worker_transforms(self.evidence_config, self.instructions, self.occlude)
         parts += [StepCounter(), RewardSum()]
         if self.wait_steps:
             parts.append(WaitSteps(self.wait_steps))
@@ -376,6 +377,9 @@ def evaluate_on_collector(
     evidence: Literal["auto", "pipeline", "none"] = "auto",
     evidence_overrides: Mapping[str, Any] | None = None,
     instructions: Literal["env", "heldout"] = "env",
+    occlude_target: bool = False,
+    occlude_margin: int = 2,
+    occlude_fill: Literal["median", "interpolate"] = "median",
     image_size: int = 0,
     device: str = "cpu",
     frames_per_worker: int = 16,
@@ -400,7 +404,8 @@ def evaluate_on_collector(
         workers (int): collector workers (processes or Ray actors); the episodes do not depend on it. Default 1.
         backend (str): ``"multi"`` (default), ``"ray"`` or ``"local"`` (``workers`` 1).
         max_steps, wait_steps, replan_every, temporal_ensemble, evidence,
-            evidence_overrides, instructions, image_size: as :func:`~talker_rl.evaluation.evaluate`.
+            evidence_overrides, instructions, occlude_target, occlude_margin,
+            occlude_fill, image_size: as :func:`~talker_rl.evaluation.evaluate`.
         device (str): the policy's device in each worker (:func:`talker_rl._device.resolve_device`).
         frames_per_worker (int): outer steps (decisions) per worker per collector batch. Default 16.
         render_threads (int): llvmpipe threads per worker (``LP_NUM_THREADS``; 0: leave it). Default 1.
@@ -459,7 +464,8 @@ def evaluate_on_collector(
     setup = _prepare(checkpoint, env=env, episodes=episodes, wait_steps=wait_steps, max_steps=max_steps,
                      replan_every=replan_every, temporal_ensemble=temporal_ensemble, evidence=evidence,
                      evidence_overrides=evidence_overrides, instructions=instructions, image_size=image_size,
-                     device=device)
+                     device=device, occlude_target=occlude_target, occlude_margin=occlude_margin,
+                     occlude_fill=occlude_fill)
     device, loaded, names, mode, policy = setup.device, setup.loaded, setup.names, setup.mode, setup.policy
     size, execute, evidence_config = setup.size, setup.execute, setup.evidence_config
     ensemble = None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble))
@@ -490,7 +496,7 @@ def evaluate_on_collector(
         make_base = _GuardedBase(_TaskEnv(name, size, horizon + int(wait_steps)))
         collector = SeededCollector(
             make_base, seeds, workers=workers, backend=backend, policy_factory=factory,
-            transforms=_EvalTransforms(evidence_config, instructions, int(wait_steps), ensemble),
+            transforms=_EvalTransforms(evidence_config, instructions, int(wait_steps), ensemble, setup.occlude),
             frames_per_worker=frames_per_worker, render_threads=render_threads, torch_threads=torch_threads,
             restarts=restarts, ray_address=ray_address, mp_start_method=mp_start_method,
         )

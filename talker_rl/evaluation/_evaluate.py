@@ -27,6 +27,12 @@ Protocol (every option is an argument of :func:`evaluate`):
       every step) with a seeded draw from the stored held-out paraphrases of
       the same form and objects (:class:`~talker_rl.captions.HeldoutInstructions`,
       never used in training); the object phrases, and so the evidence, stay.
+    * ``occlude_target`` hides the instruction's named object in every frame
+      the policy sees (:class:`~talker_rl.data.OccludeTarget` with
+      probability 1, after the tools ran on the unoccluded frame): the caption
+      still says where the object is, the image no longer shows it. A policy
+      that reads its caption keeps finding the object; one that does not
+      (BC) must guess: the gap between them measures the reading.
     * ``evidence_overrides`` changes test-time settings of that record
       (:data:`EVIDENCE_OVERRIDABLE`: tool failures, noise, cascade, gate),
       never what the policy was trained to read; the training annotation is
@@ -119,9 +125,10 @@ class _TaskEnv:
         return base
 
 
-def _worker_transforms(evidence_config: dict | None, instructions: str) -> list:
-    """A worker's transforms: the evidence pipeline (or none), with the held-out instructions before its parser."""
-    from talker_rl.data import build_evidence
+def _worker_transforms(evidence_config: dict | None, instructions: str, occlude: Mapping | None = None) -> list:
+    """A worker's transforms: the evidence pipeline (or none), with the held-out instructions before its parser,
+    then the target's occlusion (``{"margin", "fill"}`` of :class:`~talker_rl.data.OccludeTarget`; None: none)."""
+    from talker_rl.data import OccludeTarget, build_evidence
     from talker_rl.transforms import EpisodeSeed, InstructionParser
 
     parts = list(build_evidence(evidence_config)) if evidence_config is not None else []
@@ -133,6 +140,11 @@ def _worker_transforms(evidence_config: dict | None, instructions: str) -> list:
             parts = [EpisodeSeed(), HeldoutInstructions(), *parts]
         else:  # after the pipeline's EpisodeSeed, before its parser
             parts.insert(where, HeldoutInstructions())
+    if occlude is not None:
+        if not any(isinstance(t, InstructionParser) for t in parts):
+            parts.append(InstructionParser())  # no pipeline (BC, Gen-CoT): the queries name the object to hide
+        # after the tools: the evidence is measured on the frame as rendered, the policy sees it occluded
+        parts.append(OccludeTarget(1.0, margin=int(occlude["margin"]), fill=occlude["fill"]))
     return parts
 
 
@@ -211,6 +223,7 @@ class _Setup:
     size: Any
     execute: int
     evidence_config: dict | None
+    occlude: dict | None
 
     def protocol(self, *, episodes: int, seed: int, max_steps: int, wait_steps: int, temporal_ensemble,
                  instructions: str) -> dict:
@@ -227,6 +240,8 @@ class _Setup:
             "annotation": self.loaded.get("evidence") if self.mode == "pipeline" else None,
             "evidence_overrides": self.overrides,
             "instructions": instructions,
+            # the target hidden in every frame the policy sees: {"margin", "fill"}; None: the frames as rendered
+            "occlude_target": self.occlude,
             "evidence": self.evidence_config,
             "decision_every": self.execute if self.mode == "pipeline" else None,
             "image_size": list(self.size) if isinstance(self.size, tuple) else (self.size or None),
@@ -237,7 +252,8 @@ class _Setup:
 
 def _prepare(checkpoint, *, env: str, episodes: int, wait_steps: int, max_steps: int, replan_every: int,
              temporal_ensemble, evidence: str, evidence_overrides, instructions: str, image_size: int,
-             device) -> _Setup:
+             device, occlude_target: bool = False, occlude_margin: int = 2,
+             occlude_fill: str = "median") -> _Setup:
     """The argument checks, the checkpoint and the evidence config shared by :func:`evaluate` and
     :func:`~talker_rl.evaluation.evaluate_on_collector` (every ValueError their docstrings list for these)."""
     from talker_rl._device import resolve_device
@@ -254,6 +270,7 @@ def _prepare(checkpoint, *, env: str, episodes: int, wait_steps: int, max_steps:
             "held-out paraphrases)."
         )
     override_evidence({}, evidence_overrides)  # unknown fields and bad values fail before the checkpoint is read
+    occlude = _occlusion(occlude_target, occlude_margin, occlude_fill)
     overrides = dict(evidence_overrides or {})
     device = resolve_device(device, argument="device")
     loaded = load_policy(checkpoint)
@@ -300,7 +317,21 @@ def _prepare(checkpoint, *, env: str, episodes: int, wait_steps: int, max_steps:
         recorded = recorded.to_dict() if hasattr(recorded, "to_dict") else dict(recorded)
         # keyframes fall on this run's decisions: the gate counts the actions executed per decision
         evidence_config = {**override_evidence(recorded, overrides), "decision_every": execute}
-    return _Setup(device, loaded, names, mode, overrides, policy, size, execute, evidence_config)
+    return _Setup(device, loaded, names, mode, overrides, policy, size, execute, evidence_config, occlude)
+
+
+def _occlusion(occlude_target: bool, margin: int, fill: str) -> dict | None:
+    """The checked ``{"margin", "fill"}`` of the test-time occlusion, None without it."""
+    if not isinstance(occlude_target, bool):
+        raise TypeError(
+            f"occlude_target must be a bool (hide the named object in every frame or not), got "
+            f"{type(occlude_target).__name__} ({occlude_target!r})."
+        )
+    if isinstance(margin, bool) or not isinstance(margin, int) or margin < 0:
+        raise ValueError(f"occlude_margin must be an int >= 0 (pixels around the mask), got {margin!r}.")
+    if fill not in ("median", "interpolate"):
+        raise ValueError(f"Unknown occlude_fill {fill!r}. Available: ['median', 'interpolate'].")
+    return {"margin": margin, "fill": fill} if occlude_target else None
 
 
 
@@ -317,6 +348,9 @@ def evaluate(
     evidence: Literal["auto", "pipeline", "none"] = "auto",
     evidence_overrides: Mapping[str, Any] | None = None,
     instructions: Literal["env", "heldout"] = "env",
+    occlude_target: bool = False,
+    occlude_margin: int = 2,
+    occlude_fill: Literal["median", "interpolate"] = "median",
     image_size: int = 0,
     num_envs: int = 1,
     backend: Literal["serial", "parallel"] = "serial",
@@ -352,6 +386,12 @@ def evaluate(
             pipeline ran with in ``protocol["evidence"]``. Default None.
         instructions (str): ``"env"`` (default) or ``"heldout"``: replace the
             env's instruction with a seeded held-out paraphrase (see the protocol).
+        occlude_target (bool): hide the named object in every frame the
+            policy sees (see the protocol; the env must render the
+            segmentation). Default False.
+        occlude_margin (int): pixels added around its mask. Default 2.
+        occlude_fill (str): ``"median"`` (default) or ``"interpolate"``, as
+            :class:`~talker_rl.data.OccludeTarget`.
         image_size (int): camera size (0: the training size).
         num_envs (int): env workers; results do not depend on it.
         backend (str): ``"serial"`` (a torchrl ``SerialEnv``, one process) or
@@ -382,7 +422,9 @@ def evaluate(
             holding an invalid value or given for a policy that runs no evidence
             pipeline (BC, Gen-CoT, ``evidence="none"``), an unknown
             ``instructions``, an instruction the held-out set has no form for,
+            a negative ``occlude_margin``, an unknown ``occlude_fill``,
             an unknown ``backend`` or device, or ``videos`` with ``backend="parallel"``.
+        TypeError: for an ``occlude_target`` that is not a bool.
 
     Examples:
         >>> results = evaluate("runs/quickstart/in-context", env="robosuite:Lift", episodes=2)  # doctest: +SKIP
@@ -408,7 +450,8 @@ def evaluate(
     setup = _prepare(checkpoint, env=env, episodes=episodes, wait_steps=wait_steps, max_steps=max_steps,
                      replan_every=replan_every, temporal_ensemble=temporal_ensemble, evidence=evidence,
                      evidence_overrides=evidence_overrides, instructions=instructions, image_size=image_size,
-                     device=device)
+                     device=device, occlude_target=occlude_target, occlude_margin=occlude_margin,
+                     occlude_fill=occlude_fill)
     device, loaded, names, mode, policy = setup.device, setup.loaded, setup.names, setup.mode, setup.policy
     size, execute, evidence_config = setup.size, setup.execute, setup.evidence_config
     out = None if out is None else Path(out)
@@ -440,8 +483,8 @@ def evaluate(
         want_videos = out is not None and int(videos) > 0
         batched, workers = make_eval_env(
             make_base, num_envs=min(int(num_envs), int(episodes)),
-            evidence=functools.partial(_worker_transforms, evidence_config, instructions)
-            if mode == "pipeline" or instructions == "heldout" else None,
+            evidence=functools.partial(_worker_transforms, evidence_config, instructions, setup.occlude)
+            if mode == "pipeline" or instructions == "heldout" or setup.occlude is not None else None,
             record=want_videos, backend=backend, mp_start_method=mp_start_method,
             temporal_ensemble=None if temporal_ensemble is None else (policy.chunk_size, float(temporal_ensemble)),
             wait_steps=int(wait_steps),

@@ -45,10 +45,14 @@ METHODS: dict[str, MethodSpec] = {
 #: Aggregation layouts: ``generic`` (every group), ``main_table`` and ``data_efficiency`` (issue 14's shapes).
 LAYOUTS = ("generic", "main_table", "data_efficiency")
 
+#: The ``eval_sweep`` keys that every policy gets (the others change the tools, which tool-free policies do
+#: not run): ``instructions`` (``"env"`` / ``"heldout"``, ``talker-rl eval --instructions``) and
+#: ``occlude_target`` (``false`` / ``true``, ``talker-rl eval --occlude-target``).
+EVAL_POLICY_KEYS = ("instructions", "occlude_target")
+
 #: The ``eval_sweep`` keys: evidence fields that an evaluation can change at test time
-#: (``talker-rl eval --evidence-override KEY=VALUE``) and ``instructions`` (``"env"`` / ``"heldout"``,
-#: ``talker-rl eval --instructions``).
-EVAL_OVERRIDABLE = (*EVIDENCE_OVERRIDABLE, "instructions")
+#: (``talker-rl eval --evidence-override KEY=VALUE``) and :data:`EVAL_POLICY_KEYS`.
+EVAL_OVERRIDABLE = (*EVIDENCE_OVERRIDABLE, *EVAL_POLICY_KEYS)
 
 #: Test-time settings of the paper's studies that the evaluation cannot apply yet, and why.
 MISSING_EVAL_OPTIONS = {
@@ -60,7 +64,7 @@ _RUNNER_OWNED = {
     "collect": ("env", "episodes", "out", "overwrite"),
     "annotate": ("demos", "write_to", "episodes", "out", "overwrite", "examples"),
     "train": ("demos", "evidence", "scheme", "out", "seed", "overwrite", "resume"),
-    "eval": ("policy", "out", "env", "evidence", "evidence_override", "instructions"),
+    "eval": ("policy", "out", "env", "evidence", "evidence_override", "instructions", "occlude_target"),
 }
 _TOP_KEYS = ("name", "description", "layout", "tasks", "methods", "demos", "seeds", "root", "results",
              "demos_per_seed", "collect", "annotate", "train", "eval", "train_sweep", "eval_sweep", "overrides",
@@ -216,6 +220,9 @@ class ExperimentConfig:
         evidence = _evidence_fields()
         self.train_sweep = _check_sweep("train_sweep", self.train_sweep, evidence, {})
         self.eval_sweep = _check_sweep("eval_sweep", self.eval_sweep, EVAL_OVERRIDABLE, MISSING_EVAL_OPTIONS)
+        for value in self.eval_sweep.get("occlude_target", []):
+            if not isinstance(value, bool):
+                raise ValueError(f"eval_sweep.occlude_target must hold true / false, got {value!r}.")
         if not isinstance(self.overrides, dict):
             raise TypeError(f"overrides must be a table of task -> stage tables, got {self.overrides!r}.")
         for task, stages in self.overrides.items():

@@ -15,6 +15,9 @@ STAGES = ("collect", "annotate", "train", "eval")
 
 _SUBCOMMAND = {"collect": "collect", "annotate": "data-engine", "train": "train-sft", "eval": "eval"}
 
+#: The ``talker-rl eval`` defaults of the eval_sweep keys every policy gets (experiments._config.EVAL_POLICY_KEYS).
+_EVAL_POLICY_DEFAULTS = {"instructions": "env", "occlude_target": False}
+
 #: Unit costs of :func:`estimate_cost` (seconds) on the project's loaded 2-core CPU, one torch thread per run
 #: (docs/experiments.md, "Cost"). robosuite (Lift): collect with depth and segmentation at 84 px, 22 s per
 #: episode, and annotate, 3 s per episode (experiments/cost_probe.toml, load average 8-11); train-sft width 64,
@@ -204,12 +207,13 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
         return cells[cell.id]
 
     from talker_rl.data._annotate import EvidenceConfig
+    from talker_rl.experiments._config import EVAL_POLICY_KEYS
 
     train_variants = _product(config.train_sweep)
     eval_variants = _product(config.eval_sweep)
     for variant in eval_variants:
         try:
-            EvidenceConfig(**{k: v for k, v in variant.items() if k != "instructions"})
+            EvidenceConfig(**{k: v for k, v in variant.items() if k not in EVAL_POLICY_KEYS})
         except (ValueError, TypeError) as error:
             raise type(error)(f"eval_sweep variant {variant}: {error}") from error
     for task in config.tasks:
@@ -256,13 +260,14 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
                 for eval_variant in eval_variants:
                     # only what differs from the training annotation is overridden (tool-free policies: nothing);
                     # every policy reads the instructions
-                    instructions = eval_variant.get("instructions", "env")
+                    # (and the occlusion); at their defaults they are absent, so the cells planned before these
+                    # options keep their ids
                     change = {k: v for k, v in eval_variant.items()
-                              if k != "instructions" and recorded.get(k) != v} if spec.reads_tools else {}
-                    shown = {**change, **({"instructions": instructions} if instructions != "env" else {})}
-                    options = {"policy": policy, "env": task, "out": "out", **eval_opts}
-                    if instructions != "env":  # absent for "env": the cells planned before the option keep their ids
-                        options["instructions"] = instructions
+                              if k not in EVAL_POLICY_KEYS and recorded.get(k) != v} if spec.reads_tools else {}
+                    given = {k: eval_variant[k] for k in EVAL_POLICY_KEYS
+                             if k in eval_variant and eval_variant[k] != _EVAL_POLICY_DEFAULTS[k]}
+                    shown = {**change, **given}
+                    options = {"policy": policy, "env": task, "out": "out", **eval_opts, **given}
                     evaluated = add(_make_cell(
                         root, "eval",
                         f"{slug}-n{count}-{spec.name}-seed{seed}-{_variant_slug(shown)}",

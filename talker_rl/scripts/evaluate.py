@@ -102,6 +102,12 @@ class EvalConfig:
     """KEY=VALUE: change a test-time field of the policy's evidence record (detector_dropout, centroid_noise_px, noise_score_decay_px, cascade, detector_threshold, vlm_describe_prob, single_template, caption_modality, caption_frame, caption_max_verbosity, pool_size, invalid, schedule, period); VALUE is JSON, else a string"""
     instructions: Literal["env", "heldout"] = "env"
     """env: the env's instructions; heldout: a seeded paraphrase of each from the stored held-out set (same objects, verbs never seen in training)"""
+    occlude_target: bool = False
+    """hide the instruction's named object in every frame the policy sees (OccludeTarget, after the tools ran on the frame as rendered): the caption still says where it is, the image does not; compare In-Context with BC on the same episodes (needs an env rendering the segmentation)"""
+    occlude_margin: int = 2
+    """with --occlude-target: pixels added around the object's mask"""
+    occlude_fill: Literal["median", "interpolate"] = "median"
+    """with --occlude-target: median (the image's median colour) or interpolate (each row between the pixels left and right of the mask)"""
     image_size: int = 0
     """evidence camera size (0: that of the training demos); must match training"""
     num_envs: int = 1
@@ -131,7 +137,7 @@ class EvalConfig:
         for name in ("episodes", "num_envs", "video_scale"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
-        for name in ("max_steps", "wait_steps", "replan_every", "image_size", "videos", "threads"):
+        for name in ("max_steps", "wait_steps", "replan_every", "image_size", "videos", "threads", "occlude_margin"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
         if self.temporal_ensemble != -1.0 and not self.temporal_ensemble >= 0:
@@ -147,6 +153,8 @@ class EvalConfig:
             raise ValueError(f"Unknown evidence {self.evidence!r}. Available: ['auto', 'pipeline', 'none'].")
         if self.instructions not in ("env", "heldout"):
             raise ValueError(f"Unknown instructions {self.instructions!r}. Available: ['env', 'heldout'].")
+        if self.occlude_fill not in ("median", "interpolate"):
+            raise ValueError(f"Unknown occlude_fill {self.occlude_fill!r}. Available: ['median', 'interpolate'].")
         if self.env_backend not in ("serial", "parallel"):
             raise ValueError(f"Unknown env_backend {self.env_backend!r}. Available: ['serial', 'parallel'].")
         if self.env_backend == "parallel" and self.videos:

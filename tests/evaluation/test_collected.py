@@ -203,3 +203,20 @@ def test_cli_collector_config_errors(kwargs, match):
 
     with pytest.raises(ValueError, match=match):
         EvalConfig(policy="runs/x", **kwargs)
+
+
+def test_occlusion_matches_evaluate_and_reaches_the_policy(checkpoint, local):
+    options = {**EVAL, "episodes": 2, "occlude_target": True}
+    collected = evaluate_on_collector(checkpoint, backend="local", keep_rollouts=True, frames_per_worker=2, **options)
+    assert _outcomes(collected) == _outcomes(evaluate(checkpoint, **options))
+    assert collected["protocol"]["occlude_target"] == {"margin": 2, "fill": "median"}
+    # the reset frame of the same seeded episode (501: the cube in view at 16 px): the target's pixels and the
+    # margin around them painted in one colour, the caption the same
+    hidden, shown = collected["rollouts"]["testing:point"][501], local["rollouts"]["testing:point"][501]
+    image, plain = hidden[schema.IMAGE_KEY][0], shown[schema.IMAGE_KEY][0]
+    mask = hidden[schema.SEGMENTATION_KEY][0, 0] == hidden[schema.OBJECT_IDS_KEY][0, 0]
+    grown = torch.nn.functional.max_pool2d(mask[None, None].float(), 5, stride=1, padding=2)[0, 0] > 0
+    assert bool(mask.any()) and not torch.equal(image, plain)
+    assert (image[:, grown] == image[:, grown][:, :1]).all() and not (plain[:, grown] == plain[:, grown][:, :1]).all()
+    assert torch.equal(image[:, ~grown], plain[:, ~grown])
+    assert hidden[schema.CAPTION_KEY][0] == shown[schema.CAPTION_KEY][0]

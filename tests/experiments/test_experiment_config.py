@@ -45,6 +45,8 @@ def _config(**changes):
     ({"eval_sweep": {"centroid_noise_px": [-1.0]}}, r"centroid_noise_px must be a number of pixels >= 0"),
     ({"eval_sweep": {"instructions": ["env", "paraphrased"]}}, r"Unknown instructions 'paraphrased'\. Available"),
     ({"eval": {"instructions": "heldout"}}, r"Unknown key\(s\) \['instructions'\] in \[eval\]"),
+    ({"eval_sweep": {"occlude_target": [False, "yes"]}}, r"eval_sweep\.occlude_target must hold true / false, got 'yes'"),
+    ({"eval": {"occlude_target": True}}, r"Unknown key\(s\) \['occlude_target'\] in \[eval\]"),
     ({"eval": {"evidence_override": ["cascade=vlm"]}}, r"Unknown key\(s\) \['evidence_override'\] in \[eval\]"),
     ({"eval_sweep": {"detector_drop": [0.3]}}, r"Unknown key 'detector_drop' in eval_sweep\. Valid keys: \[.*"
                                                r"'detector_dropout'"),
@@ -145,7 +147,7 @@ def test_cost_estimate_from_unit_costs():
 
 
 @pytest.mark.parametrize("name", ["main_table", "data_efficiency", "supervision", "gating", "robustness",
-                                  "robustness_noise", "diversity"])
+                                  "robustness_noise", "diversity", "pick_place_named_occlude_eval"])
 def test_shipped_configs_load(name):
     config = load_experiment(REPO / "experiments" / f"{name}.toml")
     assert config.name == name and config.results == "docs/results"
@@ -165,6 +167,14 @@ def test_shipped_configs_load(name):
         assert sorted(c.config["instructions"] for c in evals) == ["env"] * 3 + ["heldout"] * 3
         assert {c.labels["eval_variant"] for c in evals if c.labels["method"] == "bc"} == {None, "instructions=heldout"}
         assert all(("--instructions" in c.command) == (c.config["instructions"] == "heldout") for c in evals)
+    if name == "pick_place_named_occlude_eval":  # every policy as rendered (pick_place_named_target's cells) and occluded
+        plain = {c.id for c in plan_cells(load_experiment(REPO / "experiments" / "pick_place_named_target.toml"))}
+        evals = [c for c in cells if c.stage == "eval"]
+        occluded = [c for c in evals if c.config["occlude_target"]]
+        assert {c.labels["method"] for c in occluded} == {"bc", "in_context"} and len(evals) == 4
+        assert {c.id for c in cells} - plain == {c.id for c in occluded}
+        assert all(("--occlude-target" in c.command) == c.config["occlude_target"] for c in evals)
+        assert {c.labels["eval_variant"] for c in occluded} == {"occlude_target=true"}
     if name == "robustness_noise":  # 3 cascades x 4 noise levels per In-Context policy, one BC evaluation
         evals = [c for c in cells if c.stage == "eval" and c.labels["task"] == "robosuite:Lift"]
         noise = sorted({c.evidence_overrides.get("centroid_noise_px", 0.0) for c in evals})

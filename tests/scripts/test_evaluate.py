@@ -388,3 +388,69 @@ def test_heldout_instructions_reach_the_prompts_and_keep_the_evidence(checkpoint
         evaluate(checkpoints["bc"], instructions="paraphrased", **EVAL)
     with pytest.raises(ValueError, match=r"Unknown instructions 'x'"):
         EvalConfig(policy="p", instructions="x")
+
+
+def _frames(monkeypatch):
+    """Record (image, segmentation, target id, caption) of every decision's row (serial backend: in-process)."""
+    from talker_rl import schema
+    from talker_rl.evaluation._rollout import EvalPolicy
+
+    seen, act = [], EvalPolicy._act
+
+    def recording(self, row):
+        caption = row.get(schema.CAPTION_KEY, "")
+        seen.append((row[schema.IMAGE_KEY].clone(), row[schema.SEGMENTATION_KEY].clone(),
+                     int(row[schema.OBJECT_IDS_KEY].reshape(-1)[0]), str(getattr(caption, "data", caption))))
+        return act(self, row)
+
+    monkeypatch.setattr(EvalPolicy, "_act", recording)
+    return seen
+
+
+@pytest.mark.parametrize("kind", ["in-context", "bc"])
+def test_occluded_target_is_hidden_from_the_policy_not_from_the_tools(checkpoints, monkeypatch, tmp_path, kind):
+    seen = _frames(monkeypatch)
+    plain = evaluate(checkpoints[kind], **{**EVAL, "episodes": 1})
+    rendered = list(seen)
+    seen.clear()
+    hidden = evaluate(checkpoints[kind], occlude_target=True, occlude_margin=1, out=tmp_path, **{**EVAL, "episodes": 1})
+    occluded = list(seen)
+    (image, seg, target, caption), (plain_image, plain_seg, _, plain_caption) = occluded[0], rendered[0]
+    # the first decision sees the same seeded scene: the same segmentation and, with tools, the same caption
+    assert torch.equal(seg, plain_seg)
+    assert caption == plain_caption and (caption.startswith("<spatial>") if kind == "in-context" else caption == "")
+    mask = seg[0] == target
+    assert int(mask.sum()) > 0
+    grown = torch.nn.functional.max_pool2d(mask[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+    # every pixel of the grown mask shows the frame's per-channel (lower) median colour, the others are untouched
+    median = plain_image.reshape(3, -1).median(dim=1).values
+    assert torch.equal(image[:, grown], median[:, None].expand(3, int(grown.sum())))
+    assert torch.equal(image[:, ~grown], plain_image[:, ~grown])
+    assert not torch.equal(image, plain_image)
+    # at every later decision too
+    for image, seg, target, _ in occluded[1:]:
+        mask = seg[0] == target
+        if bool(mask.any()):
+            assert (image[:, mask] == image[:, mask][:, :1]).all()
+    assert hidden["protocol"]["occlude_target"] == {"margin": 1, "fill": "median"}
+    assert plain["protocol"]["occlude_target"] is None
+    assert json.loads((tmp_path / "results.json").read_text())["protocol"]["occlude_target"]["margin"] == 1
+
+
+def test_bad_occlusion_options(checkpoints):
+    with pytest.raises(ValueError, match=r"occlude_margin must be an int >= 0 \(pixels around the mask\), got -1"):
+        evaluate(checkpoints["bc"], occlude_target=True, occlude_margin=-1, **EVAL)
+    with pytest.raises(ValueError, match=r"Unknown occlude_fill 'blur'. Available: \['median', 'interpolate'\]"):
+        evaluate(checkpoints["bc"], occlude_target=True, occlude_fill="blur", **EVAL)
+    with pytest.raises(TypeError, match=r"occlude_target must be a bool .*got float \(0.5\)"):
+        evaluate(checkpoints["bc"], occlude_target=0.5, **EVAL)
+    with pytest.raises(ValueError, match=r"occlude_margin must be >= 0, got -2"):
+        EvalConfig(policy="p", occlude_margin=-2)
+    with pytest.raises(ValueError, match=r"Unknown occlude_fill 'x'"):
+        EvalConfig(policy="p", occlude_fill="x")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--policy", "p", "--occlude-target", "--occlude-margin", "3", "--occlude-fill",
+                              "interpolate"])
+    config = dataclass_from_namespace(EvalConfig, args)
+    assert (config.occlude_target, config.occlude_margin, config.occlude_fill) == (True, 3, "interpolate")
