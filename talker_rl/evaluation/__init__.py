@@ -20,9 +20,22 @@ from talker_rl.evaluation._collected import evaluate_on_collector
 from talker_rl.evaluation._curves import save_curves
 from talker_rl.evaluation._evaluate import EVIDENCE_OVERRIDABLE, caption_mode, evaluate, override_evidence
 from talker_rl.evaluation._probe import counterfactual_pairs, counterfactual_probe, episode_steps
-from talker_rl.evaluation._rollout import EVIDENCE_READ_KEY, EvalPolicy, StepRecorder, make_eval_env, run_episodes
+from talker_rl.evaluation._rollout import (
+    EVIDENCE_READ_KEY,
+    EvalPolicy,
+    StepRecorder,
+    grasp_fields,
+    make_eval_env,
+    run_episodes,
+)
 from talker_rl.evaluation._training import SeedSchedule, TrainingEvaluator, episode_metrics
-from talker_rl.evaluation._stats import format_summary_table, mcnemar_exact, summarize_task, wilson_interval
+from talker_rl.evaluation._stats import (
+    first_grasp,
+    format_summary_table,
+    mcnemar_exact,
+    summarize_task,
+    wilson_interval,
+)
 
 __all__ = [
     "evaluate",
@@ -56,6 +69,8 @@ __all__ = [
     "save_curves",
     "format_summary_table",
     "summarize_task",
+    "first_grasp",
+    "grasp_fields",
     "wilson_interval",
     "mcnemar_exact",
 ]

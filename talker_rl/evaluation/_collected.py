@@ -53,7 +53,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
 from talker_rl import schema
-from talker_rl.evaluation._rollout import FAULT_KEY, EvalPolicy
+from talker_rl.evaluation._rollout import FAULT_KEY, EvalPolicy, grasp_fields
 
 __all__ = ["evaluate_on_collector", "PolicyFactory", "CollectorEvalPolicy", "WaitSteps", "episode_row",
            "DECISION_TIME_KEY", "DECISION_CLOCK_KEY", "COLLECTOR_BACKENDS"]
@@ -309,8 +309,9 @@ def episode_row(episode: TensorDictBase, seed: int, *, wait_steps: int = 0) -> d
 
     Returns:
         ``{"seed", "success", "steps", "decisions", "decisions_with_evidence",
-        "tool_calls", "timing": {"decision_ms"}, "fault"}`` (``step_ms`` is
-        added per task by :func:`evaluate_on_collector`).
+        "tool_calls", "timing": {"decision_ms"}, "fault", "first_grasp_slot",
+        "first_grasp_distance"}`` (``step_ms`` is added per task by
+        :func:`evaluate_on_collector`).
 
     Examples:
         >>> import torch
@@ -346,6 +347,7 @@ def episode_row(episode: TensorDictBase, seed: int, *, wait_steps: int = 0) -> d
         else {name: int(v) for name, v in zip(schema.TOOL_NAMES, calls[last].reshape(-1).tolist())},
         "timing": {"decision_ms": decision_ms},
         "fault": fault,
+        **grasp_fields(nxt[: last + 1]),
     }
 
 

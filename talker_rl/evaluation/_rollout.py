@@ -69,6 +69,7 @@ __all__ = [
     "SimFaultGuard",
     "make_eval_env",
     "run_episodes",
+    "grasp_fields",
     "EVIDENCE_READ_KEY",
     "FAULT_KEY",
     "FAULT_EXCEPTION",
@@ -518,6 +519,20 @@ def _value(td: TensorDictBase, key, index):
     return None if value is None else value[index]
 
 
+def grasp_fields(observations: TensorDictBase) -> dict:
+    """``{"first_grasp_slot", "first_grasp_distance"}`` of an episode's observations ``[T]`` (one per decision,
+    after it): :func:`~talker_rl.evaluation._stats.first_grasp`; both ``None`` when the gripper never closed or
+    the env writes no grip sites, gripper state or object positions."""
+    from talker_rl.evaluation._stats import first_grasp
+
+    values = [observations.get(key, None) for key in (schema.EEF_POS_KEY, schema.GRIPPER_OPEN_KEY,
+                                                      schema.OBJECT_POS_KEY)]
+    slot = distance = None
+    if all(value is not None for value in values):
+        slot, distance = first_grasp(*values)
+    return {"first_grasp_slot": slot, "first_grasp_distance": None if distance is None else round(distance, 4)}
+
+
 def run_episodes(
     env,
     workers: list | None,
@@ -552,7 +567,9 @@ def run_episodes(
         per decision, warm-up excluded; ``step_ms``: mean env step including
         the tools, the wave's mean), ``fault`` (``None``, or ``"exception"`` /
         ``"non-finite"`` for an episode the fault policy ended: it counts as a
-        failure, see the module docstring).
+        failure, see the module docstring), ``first_grasp_slot`` and
+        ``first_grasp_distance`` (:func:`grasp_fields`: the object slot the
+        first closed gripper was nearest to, 0 the named target, and how far, in metres).
     """
     num_envs = env.batch_size[0]
     rows: list[dict] = []
@@ -623,6 +640,7 @@ def run_episodes(
                 else {name: int(v) for name, v in zip(schema.TOOL_NAMES, calls.reshape(-1).tolist())},
                 "timing": {"decision_ms": 1000.0 * policy.times[j] / max(made, 1)},
                 "fault": fault,
+                **grasp_fields(nxt[j, : last + 1]),
             })
         step_ms = 1000.0 * elapsed / max(total_steps, 1)
         for row in wave_rows:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["wilson_interval", "mcnemar_exact", "summarize_task", "format_summary_table"]
+__all__ = ["wilson_interval", "mcnemar_exact", "first_grasp", "summarize_task", "format_summary_table"]
 
 _Z95 = 1.959963984540054
 
@@ -69,14 +69,71 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def first_grasp(eef_pos, gripper_open, object_pos) -> tuple[int | None, float | None]:
+    """Which object the policy went for: the object slot nearest to the grip site at the first closed gripper.
+
+    On the grounding tasks an episode can fail after the right choice (a
+    dropped object) or succeed by luck; the first grasp says whether the
+    policy went for the instruction's object at all (slot 0: the named target
+    in every env of :mod:`talker_rl.envs`; the other slots are distractors or
+    receptacles). The first observation whose gripper is closed (any arm; the
+    first such arm) decides: the slot of ``object_pos`` nearest to that arm's
+    grip site, and its distance.
+
+    Args:
+        eef_pos: ``[T, A, 3]`` (or ``[T, 3]``) grip sites, one row per observation.
+        gripper_open: ``[T, A]`` (or ``[T]``) bools, ``False`` once the gripper was commanded closed.
+        object_pos: ``[T, K, 3]`` object slot positions (NaN: an empty slot, never chosen).
+
+    Returns:
+        ``(slot, distance)`` in metres, or ``(None, None)`` when the gripper never closed.
+
+    Raises:
+        ValueError: for inputs whose step counts or arm counts disagree.
+
+    Examples:
+        >>> import torch
+        >>> eef = torch.tensor([[0.0, 0.0, 0.3], [0.2, 0.0, 0.02], [0.2, 0.0, 0.2]])
+        >>> opened = torch.tensor([True, False, False])
+        >>> objects = torch.tensor([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]).expand(3, 2, 3)
+        >>> slot, distance = first_grasp(eef, opened, objects)
+        >>> slot, round(distance, 3)
+        (1, 0.02)
+    """
+    import torch
+
+    eef = torch.as_tensor(eef_pos, dtype=torch.float64)
+    opened = torch.as_tensor(gripper_open, dtype=torch.bool)
+    objects = torch.as_tensor(object_pos, dtype=torch.float64)
+    eef = eef.unsqueeze(1) if eef.dim() == 2 else eef
+    opened = opened.unsqueeze(1) if opened.dim() == 1 else opened
+    if not (eef.shape[0] == opened.shape[0] == objects.shape[0]) or eef.shape[1] != opened.shape[1]:
+        raise ValueError(
+            f"first_grasp: eef_pos {tuple(eef.shape)}, gripper_open {tuple(opened.shape)} and object_pos "
+            f"{tuple(objects.shape)} must have the same steps [T] and arms [A]."
+        )
+    closed = (~opened).nonzero()
+    if not len(closed):
+        return None, None
+    step, arm = (int(v) for v in closed[0])
+    distances = (objects[step] - eef[step, arm]).norm(dim=-1)
+    distances = torch.where(torch.isnan(distances), torch.full_like(distances, math.inf), distances)
+    if not bool(torch.isfinite(distances).any()):
+        return None, None
+    slot = int(distances.argmin())
+    return slot, float(distances[slot])
+
+
 def summarize_task(rows: list[dict]) -> dict:
     """Per-task statistics of episode rows (``success``, ``steps``, ``decisions``,
-    ``decisions_with_evidence``, ``tool_calls``, ``timing``).
+    ``decisions_with_evidence``, ``tool_calls``, ``timing``, optionally ``first_grasp_slot``).
 
     Returns:
         ``{"episodes", "successes", "success_rate", "ci95", "mean_steps",
         "mean_decisions", "mean_decisions_with_evidence", "mean_tool_calls",
-        "decision_ms", "step_ms"}``.
+        "decision_ms", "step_ms", "first_grasps", "first_grasp_target"}``:
+        the last two count the episodes whose gripper closed at all, and those
+        whose first grasp went for the named object (slot 0, :func:`first_grasp`).
 
     Raises:
         ValueError: for no rows.
@@ -103,6 +160,8 @@ def summarize_task(rows: list[dict]) -> dict:
         "mean_tool_calls": sum(sum(r["tool_calls"].values()) for r in rows) / n,
         "decision_ms": sum(r["timing"]["decision_ms"] for r in rows) / n,
         "step_ms": sum(r["timing"]["step_ms"] for r in rows) / n,
+        "first_grasps": sum(r.get("first_grasp_slot") is not None for r in rows),
+        "first_grasp_target": sum(r.get("first_grasp_slot") == 0 for r in rows),
     }
 
 
