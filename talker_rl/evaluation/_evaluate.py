@@ -43,9 +43,14 @@ Results (returned, and ``<out>/results.json``): per episode ``task``,
 ``decisions_with_evidence`` (decisions whose prompt held a non-empty caption,
 or whose policy wrote evidence), ``tool_calls`` (per tool, wait steps
 included) and ``timing`` (``decision_ms``: mean policy forward per decision,
-warm-up excluded; ``step_ms``: mean env step including the tools); per task
-the statistics of :func:`~talker_rl.evaluation.summarize_task`, and
-``"table"``, the Markdown summary table.
+warm-up excluded; ``step_ms``: mean env step including the tools), and
+``first_grasp_slot`` / ``first_grasp_distance`` (the object slot nearest to the
+grip site when the gripper first closed, 0 the named target, and how far in
+metres: :func:`~talker_rl.evaluation.first_grasp`, read from the observation
+after each decision); per task the statistics of
+:func:`~talker_rl.evaluation.summarize_task` (with ``first_grasp_target``, the
+episodes whose first grasp went for the named object), and ``"table"``, the
+Markdown summary table.
 """
 from __future__ import annotations
 
