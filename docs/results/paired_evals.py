@@ -3,10 +3,12 @@
 ``talker-rl experiment compare`` pairs the cells of two grids under one root; this reads eval cell folders
 directly, for grids whose cells live under different roots.
 
-Run: ``python docs/results/paired_evals.py --a A_SEED0 A_SEED1 ... --b B_SEED0 B_SEED1 ... [--json OUT]``:
+Run: ``python docs/results/paired_evals.py --a A_SEED0 A_SEED1 ... --b B_SEED0 B_SEED1 ... [--outcome O] [--json OUT]``:
 the ``i``-th cell of ``--a`` is paired with the ``i``-th of ``--b`` (one training seed each), episodes matched
 by episode seed. Prints per pair and pooled: successes, both / only A / only B / neither, and the exact
-two-sided McNemar p-value of the pooled discordant episodes.
+two-sided McNemar p-value of the pooled discordant episodes. ``--outcome first_grasp_target`` pairs another
+binary outcome instead of ``success``: whether the episode's first grasp went for the named object
+(``first_grasp_slot == 0`` in results.json).
 """
 from __future__ import annotations
 
@@ -16,10 +18,14 @@ from math import comb
 from pathlib import Path
 
 
-def outcomes(cell: str) -> dict[int, bool]:
-    """``{episode seed: success}`` of an eval cell folder (its ``out/results.json``)."""
+def outcomes(cell: str, outcome: str = "success") -> dict[int, bool]:
+    """``{episode seed: outcome}`` of an eval cell folder (its ``out/results.json``)."""
     results = json.loads((Path(cell) / "out" / "results.json").read_text())
     episodes = results["episodes"] if isinstance(results, dict) else results
+    if outcome == "first_grasp_target":
+        if any("first_grasp_slot" not in e for e in episodes):
+            raise SystemExit(f"{cell}'s results.json has no first_grasp_slot (evaluated before the field existed).")
+        return {int(e["seed"]): e["first_grasp_slot"] == 0 for e in episodes}
     return {int(e["seed"]): bool(e["success"]) for e in episodes}
 
 
@@ -32,13 +38,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--a", nargs="+", required=True)
     parser.add_argument("--b", nargs="+", required=True)
+    parser.add_argument("--outcome", choices=["success", "first_grasp_target"], default="success")
     parser.add_argument("--json", default=None, help="write the table here")
     args = parser.parse_args()
     if len(args.a) != len(args.b):
         raise SystemExit(f"--a has {len(args.a)} cells and --b {len(args.b)}: pair them one to one.")
     rows, pooled = [], [0, 0, 0, 0]
     for cell_a, cell_b in zip(args.a, args.b):
-        a, b = outcomes(cell_a), outcomes(cell_b)
+        a, b = outcomes(cell_a, args.outcome), outcomes(cell_b, args.outcome)
         if a.keys() != b.keys():
             raise SystemExit(f"{cell_a} and {cell_b} ran different episodes.")
         counts = [sum(a[s] and b[s] for s in a), sum(a[s] and not b[s] for s in a),
@@ -52,7 +59,8 @@ def main() -> None:
     print(f"pooled: A {pooled[0] + pooled[1]}, B {pooled[0] + pooled[2]} of {sum(pooled)}; both / only A / only B / "
           f"neither {pooled}; exact McNemar p = {p:.2g}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"pairs": rows, "pooled": pooled, "mcnemar_p": p}, indent=1))
+        Path(args.json).write_text(json.dumps({"outcome": args.outcome, "pairs": rows, "pooled": pooled,
+                                               "mcnemar_p": p}, indent=1))
 
 
 if __name__ == "__main__":
