@@ -326,7 +326,8 @@ def _write_chunks(path: Path, chunks: Callable[[], Iterator[TensorDictBase]]) ->
     the number of rows written.
 
     Raises:
-        ValueError: when the chunks do not hold the same keys.
+        ValueError: when the chunks do not hold the same keys, or one episode
+            is split between two chunks.
     """
     # 1. the vocabularies (a column and its ("next", ...) twin share one) and the sizes
     strings: dict[str, set[str]] = {}
@@ -335,9 +336,15 @@ def _write_chunks(path: Path, chunks: Callable[[], Iterator[TensorDictBase]]) ->
     for chunk in chunks():
         for key, (flat, _) in _string_columns(chunk).items():
             strings.setdefault(_path(key), set()).update(flat)
+        episode = torch.as_tensor(chunk.get(EPISODE_KEY)).reshape(-1)
+        if episodes and int(episode[0]) == int(episodes[-1][-1]):
+            raise ValueError(
+                f"episode {int(episode[0])} is split between two chunks; each chunk must end on an episode's "
+                "last step."
+            )
         num_rows += chunk.shape[0]
         num_episodes += int(_last_rows(chunk).sum())
-        episodes.append(torch.as_tensor(chunk.get(EPISODE_KEY)).reshape(-1))
+        episodes.append(episode)
     vocabularies = {name: sorted(words | strings.get(_twin(name), set())) for name, words in strings.items()}
     # 2. the ("next", key) columns equal to key one row later within every episode, and the integer ranges
     leaves: set[tuple[str, ...]] | None = None

@@ -358,6 +358,10 @@ def test_chunks_with_other_keys_are_refused(tmp_path):
     with pytest.raises(ValueError, match=r"every episode of a block must hold the same keys: episode 1 has "
                                          r"\[\('extra',\)\] more and \[\] fewer than episode 0"):
         _write_chunks(tmp_path / "block", lambda: iter((first, second)))
+    (whole,) = _with_episode(_rollouts(steps=(4,)))
+    with pytest.raises(ValueError, match=r"episode 0 is split between two chunks; each chunk must end on an "
+                                         r"episode's last step"):
+        _write_chunks(tmp_path / "split", lambda: iter((whole[:2], whole[2:])))
 
 
 def test_consolidation_holds_at_most_two_episodes_at_a_time(tmp_path, monkeypatch):
