@@ -70,3 +70,16 @@ def test_evaluation_rows_report_the_first_grasp_of_their_rollout():
     assert grasped >= 1, "the random policy never closed its gripper: pick another seed"
     task = results["tasks"]["testing:point"]
     assert task["first_grasps"] == grasped and task["first_grasp_target"] == grasped  # one object: slot 0
+
+
+def test_grasp_fields_without_robot_or_object_entries_are_none():
+    from tensordict import TensorDict
+
+    from talker_rl import schema
+    from talker_rl.evaluation import grasp_fields
+
+    observations = TensorDict({schema.EEF_POS_KEY: torch.zeros(2, 1, 3),
+                               schema.GRIPPER_OPEN_KEY: torch.tensor([[True], [False]])}, batch_size=[2])
+    assert grasp_fields(observations) == {"first_grasp_slot": None, "first_grasp_distance": None}
+    observations.set(schema.OBJECT_POS_KEY, torch.tensor([[[0.0, 0.0, 0.12345678]]]).expand(2, 1, 3))
+    assert grasp_fields(observations) == {"first_grasp_slot": 0, "first_grasp_distance": 0.1235}
