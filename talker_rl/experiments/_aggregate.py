@@ -59,10 +59,14 @@ def _pool(seeds: dict[int, dict]) -> dict:
         values = [s[key] for s in seeds.values() if s.get(key) is not None]
         return sum(values) / len(values) if values else None
 
+    # the first grasps (evaluate's first_grasp_target / first_grasps), when every seed's evaluation counted them
+    grasped = [s.get("first_grasp_target") for s in seeds.values()]
     return {"successes": successes, "episodes": episodes, "success_rate": successes / episodes, "ci95": [low, high],
             "seeds": sorted(seeds), "seed_mean": mean, "seed_std": std, "decision_ms": average("decision_ms"),
             "decisions_with_evidence": average("mean_decisions_with_evidence"),
-            "tool_calls": average("mean_tool_calls")}
+            "tool_calls": average("mean_tool_calls"),
+            "first_grasp_target": None if None in grasped else sum(grasped),
+            "first_grasps": None if None in grasped else sum(s["first_grasps"] for s in seeds.values())}
 
 
 def collect_groups(config, *, root: str | Path | None = None) -> list[dict]:
@@ -74,7 +78,9 @@ def collect_groups(config, *, root: str | Path | None = None) -> list[dict]:
     Returns:
         One dict per group: ``task``, ``demos``, ``train_variant``, ``eval_variant``,
         ``method``, ``seeds`` (``{seed: {"successes", "episodes", "success_rate", "ci95",
-        "decision_ms", "mean_decisions_with_evidence", "mean_tool_calls", "cell"}}``),
+        "decision_ms", "mean_decisions_with_evidence", "mean_tool_calls", "first_grasp_target",
+        "first_grasps", "cell"}}``; the first-grasp counts are ``None`` for evaluations made
+        before they existed),
         ``missing_seeds`` and ``pooled`` (:data:`POOLING`; ``None`` without any seed).
     """
     from talker_rl.evaluation._stats import wilson_interval
@@ -104,7 +110,9 @@ def collect_groups(config, *, root: str | Path | None = None) -> list[dict]:
                                 "ci95": list(wilson_interval(successes, episodes)),
                                 "decision_ms": result.get("decision_ms"),
                                 "mean_decisions_with_evidence": result.get("mean_decisions_with_evidence"),
-                                "mean_tool_calls": result.get("mean_tool_calls"), "cell": cell.id,
+                                "mean_tool_calls": result.get("mean_tool_calls"),
+                                "first_grasp_target": result.get("first_grasp_target"),
+                                "first_grasps": result.get("first_grasps"), "cell": cell.id,
                             }
                         groups.append({"task": task, "demos": count, "train_variant": train_variant,
                                        "eval_variant": eval_variant, "method": spec.name, "seeds": seeds,
@@ -333,6 +341,20 @@ def _markdown(config, groups: list[dict], command: str, sweeps: bool, paired: li
             values = [pooled["decision_ms"], pooled["decisions_with_evidence"], pooled["tool_calls"]]
             lines.append("| " + " | ".join(lead(key) + [method] + ["-" if v is None else f"{v:.1f}" for v in values])
                          + " |")
+    grasped = [(key, method, by_method[method]["pooled"]) for key, by_method in rows.items() for method in methods
+               if by_method[method]["pooled"] is not None
+               and by_method[method]["pooled"].get("first_grasp_target") is not None]
+    if grasped:
+        lines += ["", "## First grasp on the named object", "",
+                  "Episodes whose gripper first closed nearest to the instruction's object (slot 0 of the evidence; "
+                  "`first_grasp_slot` in results.json) [95 % Wilson interval], and episodes whose gripper closed "
+                  "at all.", "",
+                  "| " + " | ".join(head + ["method", "first grasp on the named object", "gripper closed"]) + " |",
+                  "|" + "---|" * (len(head) + 3)]
+        for key, method, pooled in grasped:
+            lines.append("| " + " | ".join(lead(key) + [method, format_rate(pooled["first_grasp_target"],
+                                                                             pooled["episodes"]),
+                                                        f"{pooled['first_grasps']}/{pooled['episodes']}"]) + " |")
     if paired:
         lines += ["", "## Paired by episode (same training seed, same evaluation episode)", "",
                   "Counts pooled over the training seeds (per seed in brackets: both / only A / only B / neither); "

@@ -208,3 +208,24 @@ def test_compare_pairs_grids_of_one_demo_count_each_across_counts(tmp_path):
     # two counts on one side: the counts are matched (5 has no counterpart among 3 and 7)
     several = ExperimentConfig(name="several", demos=[3, 7], **{**common, "layout": "generic"})
     assert compare_experiments(more, several, root=root, out=tmp_path / "results")["pairs"] == []
+
+
+def test_first_grasps_are_pooled_and_tabled_when_every_seed_counted_them(tmp_path):
+    root = tmp_path / "cells"
+    config = ExperimentConfig(name="grasp", tasks=["testing:point"], methods=["bc", "in_context"], demos=[3],
+                              seeds=[0, 1], root=str(root))
+    cells = _evals(config, root)
+    _finish(cells[("testing:point", "bc", 0, 3)], root, 2, 10, first_grasp_target=3, first_grasps=9)
+    _finish(cells[("testing:point", "bc", 1, 3)], root, 1, 10, first_grasp_target=5, first_grasps=10)
+    # an In-Context seed evaluated before the counts existed: no pooled count for In-Context
+    _finish(cells[("testing:point", "in_context", 0, 3)], root, 4, 10, first_grasp_target=8, first_grasps=10)
+    _finish(cells[("testing:point", "in_context", 1, 3)], root, 4, 10)
+    aggregate(config, root=root, out=tmp_path / "results", command="x")
+    groups = {g["method"]: g for g in json.loads((tmp_path / "results" / "grasp_per_seed.json").read_text())["groups"]}
+    assert (groups["bc"]["pooled"]["first_grasp_target"], groups["bc"]["pooled"]["first_grasps"]) == (8, 19)
+    assert groups["in_context"]["pooled"]["first_grasp_target"] is None
+    assert groups["in_context"]["seeds"]["0"]["first_grasp_target"] == 8
+    markdown = (tmp_path / "results" / "grasp.md").read_text()
+    assert "## First grasp on the named object" in markdown
+    assert "| testing:point | 3 | bc | 8/20 = 40 % [22, 61] | 19/20 |" in markdown
+    assert "| testing:point | 3 | in_context |" not in markdown.split("## First grasp")[1]
