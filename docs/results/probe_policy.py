@@ -11,6 +11,11 @@ the expert would, 0 = ignores the caption), ``toward`` (fraction of pairs moved 
 ``--occlude``: the probe with the target object painted over in every probed image
 (:class:`talker_rl.data.OccludeTarget`, margin ``--occlude-margin``, fill ``--occlude-fill``): where the image no longer shows the object,
 only the caption can move the chunk (the condition ``train-sft --occlude-target`` trains on).
+
+``--by-target``: for tasks whose episodes name different objects (PickPlaceNamed), where moving one episode's target
+to where the next episode had *its* target would describe an object that is not in the scene: the demos are grouped
+by the instruction's named object and each group (two demos or more) probed on its own; prints each group's result
+and ``pairs``, ``follow`` and ``toward`` over all of them (pair-weighted means).
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ def main() -> None:
     parser.add_argument("--occlude", action="store_true", help="paint the target over in every probed image")
     parser.add_argument("--occlude-margin", type=int, default=2)
     parser.add_argument("--occlude-fill", choices=["median", "interpolate"], default="median")
+    parser.add_argument("--by-target", action="store_true", help="probe the demos of each named object apart")
     args = parser.parse_args()
 
     import torch
@@ -51,8 +57,25 @@ def main() -> None:
         # only the image changes: the queries the parser writes stay out of the probed rows
         hidden = OccludeTarget(1.0, margin=args.occlude_margin, fill=args.occlude_fill)(InstructionParser()(steps.clone()))
         steps.set(schema.IMAGE_KEY, hidden.get(schema.IMAGE_KEY))
-    result = counterfactual_probe(policy, steps, annotation)
-    print(json.dumps({key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()}))
+    def rounded(result):
+        return {key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()}
+
+    if not args.by_target:
+        print(json.dumps(rounded(counterfactual_probe(policy, steps, annotation))))
+        return
+    from talker_rl import schema
+    from talker_rl.transforms import InstructionParser
+
+    queries = InstructionParser()(steps.clone()).get(schema.OBJECT_QUERIES_KEY).tolist()
+    rows: dict[str, list[int]] = {}
+    for i, query in enumerate(queries):
+        rows.setdefault(query[0] if isinstance(query, (list, tuple)) else query, []).append(i)
+    groups = {name: rounded(counterfactual_probe(policy, steps[torch.tensor(index)], annotation))
+              for name, index in sorted(rows.items()) if len(index) >= 2}
+    pairs = sum(group["pairs"] for group in groups.values())
+    pooled = {key: round(sum(group["pairs"] * group[key] for group in groups.values()) / pairs, 4)
+              for key in ("follow", "toward")}
+    print(json.dumps({"groups": groups, "pairs": pairs, **pooled}))
 
 
 if __name__ == "__main__":
