@@ -1,6 +1,7 @@
 """The cells of an experiment grid: collect -> annotate -> train -> eval, each with its exact command."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -14,9 +15,6 @@ __all__ = ["Cell", "plan_cells", "cell_command", "estimate_cost", "DEFAULT_COSTS
 STAGES = ("collect", "annotate", "train", "eval")
 
 _SUBCOMMAND = {"collect": "collect", "annotate": "data-engine", "train": "train-sft", "eval": "eval"}
-
-#: The ``talker-rl eval`` defaults of the eval_sweep keys every policy gets (experiments._config.EVAL_POLICY_KEYS).
-_EVAL_POLICY_DEFAULTS = {"instructions": "env", "occlude_target": False}
 
 #: Unit costs of :func:`estimate_cost` (seconds) on the project's loaded 2-core CPU, one torch thread per run
 #: (docs/experiments.md, "Cost"). robosuite (Lift): collect with depth and segmentation at 84 px, 22 s per
@@ -208,6 +206,10 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
 
     from talker_rl.data._annotate import EvidenceConfig
     from talker_rl.experiments._config import EVAL_POLICY_KEYS
+    from talker_rl.scripts.evaluate import EvalConfig
+
+    # the `talker-rl eval` defaults of the eval_sweep keys every policy gets
+    eval_defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig) if f.name in EVAL_POLICY_KEYS}
 
     train_variants = _product(config.train_sweep)
     eval_variants = _product(config.eval_sweep)
@@ -265,7 +267,7 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
                     change = {k: v for k, v in eval_variant.items()
                               if k not in EVAL_POLICY_KEYS and recorded.get(k) != v} if spec.reads_tools else {}
                     given = {k: eval_variant[k] for k in EVAL_POLICY_KEYS
-                             if k in eval_variant and eval_variant[k] != _EVAL_POLICY_DEFAULTS[k]}
+                             if k in eval_variant and eval_variant[k] != eval_defaults[k]}
                     shown = {**change, **given}
                     options = {"policy": policy, "env": task, "out": "out", **eval_opts, **given}
                     evaluated = add(_make_cell(

@@ -432,6 +432,18 @@ def test_occluded_target_is_hidden_from_the_policy_not_from_the_tools(checkpoint
         mask = seg[0] == target
         if bool(mask.any()):
             assert (image[:, mask] == image[:, mask][:, :1]).all()
+    # the tools come first (they measure the frame as rendered), the occlusion last
+    from talker_rl.data import OccludeTarget
+    from talker_rl.evaluation._evaluate import _worker_transforms
+    from talker_rl.transforms import CaptionRenderer, InstructionParser
+
+    config = hidden["protocol"]["evidence"]
+    parts = _worker_transforms(config, "env", {"margin": 1, "fill": "median"})
+    assert isinstance(parts[-1], OccludeTarget) and (parts[-1].margin, parts[-1].prob) == (1, 1.0)
+    if config is not None:
+        assert any(isinstance(t, CaptionRenderer) for t in parts[:-1])
+    else:  # no pipeline: a parser of its own, for the queries that name the object
+        assert [type(t) for t in parts] == [InstructionParser, OccludeTarget]
     assert hidden["protocol"]["occlude_target"] == {"margin": 1, "fill": "median"}
     assert plain["protocol"]["occlude_target"] is None
     assert json.loads((tmp_path / "results.json").read_text())["protocol"]["occlude_target"]["margin"] == 1
