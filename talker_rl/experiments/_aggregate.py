@@ -22,7 +22,7 @@ import math
 import shlex
 from pathlib import Path
 
-from talker_rl.experiments._plan import _product, plan_grid, variant_label
+from talker_rl.experiments._plan import _eval_variants, _product, plan_grid, variant_label
 from talker_rl.experiments._runner import read_done
 
 __all__ = ["aggregate", "collect_groups", "compare_experiments", "paired_comparisons", "format_rate", "POOLING"]
@@ -89,7 +89,7 @@ def collect_groups(config, *, root: str | Path | None = None) -> list[dict]:
     planned, grid = plan_grid(config, root=root)
     cells = {c.id: c for c in planned}
     train_labels = [variant_label(v) for v in _product(config.train_sweep)]
-    eval_labels = [variant_label(v) for v in _product(config.eval_sweep)]
+    eval_labels = [variant_label(v) for v in _eval_variants(config.eval_sweep)]
     groups = []
     for task in config.tasks:
         for count in config.demos:

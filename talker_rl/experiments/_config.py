@@ -47,8 +47,13 @@ LAYOUTS = ("generic", "main_table", "data_efficiency")
 
 #: The ``eval_sweep`` keys that every policy gets (the others change the tools, which tool-free policies do
 #: not run): ``instructions`` (``"env"`` / ``"heldout"``, ``talker-rl eval --instructions``) and
-#: ``occlude_target`` (``false`` / ``true``, ``talker-rl eval --occlude-target``).
-EVAL_POLICY_KEYS = ("instructions", "occlude_target")
+#: ``occlude_target`` (``false`` / ``true``, ``talker-rl eval --occlude-target``) with its options
+#: :data:`OCCLUSION_OPTIONS`.
+EVAL_POLICY_KEYS = ("instructions", "occlude_target", "occlude_fill", "occlude_margin")
+
+#: The ``eval_sweep`` keys that apply only where ``occlude_target`` is true (``--occlude-fill``,
+#: ``--occlude-margin``): a variant without occlusion drops them, so it is planned once.
+OCCLUSION_OPTIONS = ("occlude_fill", "occlude_margin")
 
 #: The ``eval_sweep`` keys: evidence fields that an evaluation can change at test time
 #: (``talker-rl eval --evidence-override KEY=VALUE``) and :data:`EVAL_POLICY_KEYS`.
@@ -64,7 +69,7 @@ _RUNNER_OWNED = {
     "collect": ("env", "episodes", "out", "overwrite"),
     "annotate": ("demos", "write_to", "episodes", "out", "overwrite", "examples"),
     "train": ("demos", "evidence", "scheme", "out", "seed", "overwrite", "resume"),
-    "eval": ("policy", "out", "env", "evidence", "evidence_override", "instructions", "occlude_target"),
+    "eval": ("policy", "out", "env", "evidence", "evidence_override", *EVAL_POLICY_KEYS),
 }
 _TOP_KEYS = ("name", "description", "layout", "tasks", "methods", "demos", "seeds", "root", "results",
              "demos_per_seed", "collect", "annotate", "train", "eval", "train_sweep", "eval_sweep", "overrides",
@@ -223,6 +228,19 @@ class ExperimentConfig:
         for value in self.eval_sweep.get("occlude_target", []):
             if not isinstance(value, bool):
                 raise ValueError(f"eval_sweep.occlude_target must hold true / false, got {value!r}.")
+        for value in self.eval_sweep.get("occlude_fill", []):
+            if value not in ("median", "interpolate"):
+                raise ValueError(f"eval_sweep.occlude_fill must hold 'median' / 'interpolate', got {value!r}.")
+        for value in self.eval_sweep.get("occlude_margin", []):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"eval_sweep.occlude_margin must hold integers >= 0, got {value!r}.")
+        if any(key in self.eval_sweep for key in OCCLUSION_OPTIONS) and True not in self.eval_sweep.get(
+            "occlude_target", []
+        ):
+            raise ValueError(
+                f"eval_sweep sets {[k for k in OCCLUSION_OPTIONS if k in self.eval_sweep]} but no variant occludes "
+                f"the target: add occlude_target = [true] (or [false, true]) to eval_sweep."
+            )
         if not isinstance(self.overrides, dict):
             raise TypeError(f"overrides must be a table of task -> stage tables, got {self.overrides!r}.")
         for task, stages in self.overrides.items():

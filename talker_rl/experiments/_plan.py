@@ -68,6 +68,19 @@ def _product(sweep: dict) -> list[dict]:
     return [dict(zip(keys, values)) for values in itertools.product(*(sweep[k] for k in keys))]
 
 
+def _eval_variants(sweep: dict) -> list[dict]:
+    """``_product(sweep)`` where a variant that does not occlude the target drops the occlusion's
+    options (they change nothing there): each evaluation is planned once."""
+    from talker_rl.experiments._config import OCCLUSION_OPTIONS
+
+    variants = {}
+    for variant in _product(sweep):
+        if not variant.get("occlude_target", False):
+            variant = {k: v for k, v in variant.items() if k not in OCCLUSION_OPTIONS}
+        variants.setdefault(json.dumps(variant, sort_keys=True), variant)
+    return list(variants.values())
+
+
 @dataclass(frozen=True)
 class Cell:
     """One unit of work with a folder ``<root>/<id>/``.
@@ -212,7 +225,7 @@ def plan_grid(config, *, root: str | Path | None = None) -> tuple[list[Cell], di
     eval_defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig) if f.name in EVAL_POLICY_KEYS}
 
     train_variants = _product(config.train_sweep)
-    eval_variants = _product(config.eval_sweep)
+    eval_variants = _eval_variants(config.eval_sweep)
     for variant in eval_variants:
         try:
             EvidenceConfig(**{k: v for k, v in variant.items() if k not in EVAL_POLICY_KEYS})

@@ -47,6 +47,11 @@ def _config(**changes):
     ({"eval": {"instructions": "heldout"}}, r"Unknown key\(s\) \['instructions'\] in \[eval\]"),
     ({"eval_sweep": {"occlude_target": [False, "yes"]}}, r"eval_sweep\.occlude_target must hold true / false, got 'yes'"),
     ({"eval": {"occlude_target": True}}, r"Unknown key\(s\) \['occlude_target'\] in \[eval\]"),
+    ({"eval": {"occlude_fill": "interpolate"}}, r"Unknown key\(s\) \['occlude_fill'\] in \[eval\]"),
+    ({"eval_sweep": {"occlude_target": [True], "occlude_fill": ["blur"]}},
+     r"eval_sweep\.occlude_fill must hold 'median' / 'interpolate', got 'blur'"),
+    ({"eval_sweep": {"occlude_target": [True], "occlude_margin": [-1]}}, r"occlude_margin must hold integers >= 0, got -1"),
+    ({"eval_sweep": {"occlude_fill": ["interpolate"]}}, r"no variant occludes the target: add occlude_target = \[true\]"),
     ({"eval": {"evidence_override": ["cascade=vlm"]}}, r"Unknown key\(s\) \['evidence_override'\] in \[eval\]"),
     ({"eval_sweep": {"detector_drop": [0.3]}}, r"Unknown key 'detector_drop' in eval_sweep\. Valid keys: \[.*"
                                                r"'detector_dropout'"),
@@ -171,10 +176,13 @@ def test_shipped_configs_load(name):
         plain = {c.id for c in plan_cells(load_experiment(REPO / "experiments" / "pick_place_named_target.toml"))}
         evals = [c for c in cells if c.stage == "eval"]
         occluded = [c for c in evals if c.config["occlude_target"]]
-        assert {c.labels["method"] for c in occluded} == {"bc", "in_context"} and len(evals) == 4
-        assert {c.id for c in cells} - plain == {c.id for c in occluded}
+        # plain, median fill, interpolated fill: the fill is swept where the object is hidden only
+        assert {c.labels["method"] for c in occluded} == {"bc", "in_context"} and len(evals) == 6
+        assert len(occluded) == 4 and {c.id for c in cells} - plain == {c.id for c in occluded}
         assert all(("--occlude-target" in c.command) == c.config["occlude_target"] for c in evals)
-        assert {c.labels["eval_variant"] for c in occluded} == {"occlude_target=true"}
+        assert sorted(c.labels["eval_variant"] for c in occluded) == (
+            ["occlude_target=true"] * 2 + ["occlude_target=true,occlude_fill=interpolate"] * 2)
+        assert all(("--occlude-fill interpolate" in c.command) == ("fill" in c.labels["eval_variant"]) for c in occluded)
     if name == "robustness_noise":  # 3 cascades x 4 noise levels per In-Context policy, one BC evaluation
         evals = [c for c in cells if c.stage == "eval" and c.labels["task"] == "robosuite:Lift"]
         noise = sorted({c.evidence_overrides.get("centroid_noise_px", 0.0) for c in evals})
