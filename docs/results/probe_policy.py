@@ -14,8 +14,14 @@ only the caption can move the chunk (the condition ``train-sft --occlude-target`
 
 ``--by-target``: for tasks whose episodes name different objects (PickPlaceNamed), where moving one episode's target
 to where the next episode had *its* target would describe an object that is not in the scene: the demos are grouped
-by the instruction's named object and each group (two demos or more) probed on its own; prints each group's result
-and ``pairs``, ``follow`` and ``toward`` over all of them (pair-weighted means).
+by the instruction's named object and each group (two demos or more) probed on its own
+(``counterfactual_probe(..., by_target=True)``); prints the figures over all pairs and each group's.
+
+``--steps S [S ...]``: probe step ``S`` of every demo instead of step 0 (:func:`talker_rl.evaluation.episode_steps`;
+episodes shorter than ``S + 1`` are left out): later steps probe the policy on its approach, where the gripper has
+moved. The expert's shift is still the next episode's chunk minus this one's at the same step, so it stands for the
+direction toward the described place only while the grippers of the two episodes are near each other (early steps).
+With more than one step the output is ``{"steps": {"S": result, ...}}``.
 """
 from __future__ import annotations
 
@@ -32,12 +38,13 @@ def main() -> None:
     parser.add_argument("--occlude-margin", type=int, default=2)
     parser.add_argument("--occlude-fill", choices=["median", "interpolate"], default="median")
     parser.add_argument("--by-target", action="store_true", help="probe the demos of each named object apart")
+    parser.add_argument("--steps", type=int, nargs="+", default=[0], help="the demo steps probed (default 0)")
     args = parser.parse_args()
 
     import torch
 
     from talker_rl.data import EvidenceConfig, make_sft_buffer
-    from talker_rl.evaluation import counterfactual_probe, episode_steps, load_policy
+    from talker_rl.evaluation import episode_steps, load_policy
 
     torch.set_num_threads(args.threads)
     loaded = load_policy(args.policy)
@@ -48,34 +55,31 @@ def main() -> None:
     policy = loaded["policy"]
     data = make_sft_buffer(args.demos, chunk_size=policy.chunk_size, action_tokenizer=policy.action_tokenizer,
                            batch_size=1, captions="demos")
-    steps = episode_steps(data)
-    if args.occlude:
-        from talker_rl import schema
-        from talker_rl.data import OccludeTarget
-        from talker_rl.transforms import InstructionParser
+    results = {str(step): probe(policy, episode_steps(data, step=step), annotation, args) for step in args.steps}
+    print(json.dumps(results[str(args.steps[0])] if len(args.steps) == 1 else {"steps": results}))
 
+
+def probe(policy, steps, annotation, args) -> dict:
+    """The probe's result on the rows ``steps`` (one demo step), as the options ask."""
+    from talker_rl import schema
+    from talker_rl.data import OccludeTarget
+    from talker_rl.evaluation import counterfactual_probe
+    from talker_rl.transforms import InstructionParser
+
+    if args.occlude:
         # only the image changes: the queries the parser writes stay out of the probed rows
         hidden = OccludeTarget(1.0, margin=args.occlude_margin, fill=args.occlude_fill)(InstructionParser()(steps.clone()))
         steps.set(schema.IMAGE_KEY, hidden.get(schema.IMAGE_KEY))
-    def rounded(result):
-        return {key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()}
 
-    if not args.by_target:
-        print(json.dumps(rounded(counterfactual_probe(policy, steps, annotation))))
-        return
-    from talker_rl import schema
-    from talker_rl.transforms import InstructionParser
+    result = counterfactual_probe(policy, steps, annotation, by_target=args.by_target)
+    if args.by_target:
+        return {**_rounded(result), "groups": {name: _rounded(group) for name, group in result["groups"].items()}}
+    return _rounded(result)
 
-    queries = InstructionParser()(steps.clone()).get(schema.OBJECT_QUERIES_KEY).tolist()
-    rows: dict[str, list[int]] = {}
-    for i, query in enumerate(queries):
-        rows.setdefault(query[0] if isinstance(query, (list, tuple)) else query, []).append(i)
-    groups = {name: rounded(counterfactual_probe(policy, steps[torch.tensor(index)], annotation))
-              for name, index in sorted(rows.items()) if len(index) >= 2}
-    pairs = sum(group["pairs"] for group in groups.values())
-    pooled = {key: round(sum(group["pairs"] * group[key] for group in groups.values()) / pairs, 4)
-              for key in ("follow", "toward")}
-    print(json.dumps({"groups": groups, "pairs": pairs, **pooled}))
+
+def _rounded(result: dict) -> dict:
+    return {key: (round(value, 4) if isinstance(value, float) else value) for key, value in result.items()
+            if key != "groups"}
 
 
 if __name__ == "__main__":

@@ -22,6 +22,10 @@ Figures (``counterfactual_probe``'s result):
     ``response``: mean ``|r_i|``; ``expert_shift``: mean ``|e_i|`` (action units).
     ``pairs``: observations probed.
 
+Where the episodes name different objects, ``counterfactual_probe(..., by_target=True)`` pairs each
+row with the next row naming the same object (a location of another object would describe an object
+that is not in the scene).
+
 A policy that reads no caption (plain BC, evaluated with empty captions) has
 ``r = 0``, so ``follow = 0`` by construction: the probe is reported for
 In-Context policies.
@@ -107,7 +111,7 @@ def counterfactual_pairs(steps: TensorDictBase, evidence) -> tuple[TensorDictBas
             raise ValueError(
                 f"the counterfactual for row {i} would put {names[j][:1]} (the target of row {j}) into row {i}'s "
                 f"scene, whose target is {names[i][:1]}: that object is not in the scene; probe episodes of one "
-                "task."
+                "task, or pass by_target=True to counterfactual_probe (rows paired within each named object)."
             )
     moved = observed.clone()
     moved_uv, moved_depth = uv.clone(), depth.clone()
@@ -133,6 +137,7 @@ def counterfactual_probe(
     steps: TensorDictBase,
     evidence,
     *,
+    by_target: bool = False,
     position_dims: Sequence[int] = (0, 1, 2),
     chunk_key=schema.ACTION_CHUNK_KEY,
     expert_key=schema.ACTION_CHUNK_KEY,
@@ -147,16 +152,24 @@ def counterfactual_probe(
         evidence: the policy's :class:`~talker_rl.data.EvidenceConfig` (see :func:`counterfactual_pairs`).
 
     Keyword Args:
+        by_target: for tasks whose episodes name different objects (PickPlaceNamed): the rows are grouped by
+            the instruction's named object (the first query of :class:`~talker_rl.transforms.InstructionParser`)
+            and each group of two rows or more is probed on its own, every row paired with the next row of
+            its group (moving one episode's target to where another episode had *another* object would describe
+            an object that is not in the scene). The figures are then over all pairs of all groups (``follow``
+            the least-squares slope over all of them), and ``"groups"`` holds each group's own figures.
+            Default False (every row paired with the next row; mixed targets raise).
         position_dims: action dimensions compared (the translation; robosuite's OSC: 0, 1, 2).
         chunk_key, expert_key: where the policy writes its chunk and where the rows hold the expert's.
 
     Returns:
-        ``{"pairs", "follow", "toward", "response", "expert_shift"}`` (module docstring).
+        ``{"pairs", "follow", "toward", "response", "expert_shift"}`` (module docstring), with
+        ``"groups": {object name: figures}`` when ``by_target``.
 
     Raises:
         ValueError: see :func:`counterfactual_pairs`; when the expert chunks
-            are all equal (no shift to follow), or a position dimension is
-            outside the action.
+            are all equal (no shift to follow), a position dimension is
+            outside the action, or (``by_target``) no named object has two rows.
 
     Examples:
         >>> import tempfile
@@ -177,20 +190,52 @@ def counterfactual_probe(
         ...                          in_keys=[("observation", "image")], out_keys=[("vla_action", "chunk")])
         >>> counterfactual_probe(blind, steps, EvidenceConfig(single_template=True))["follow"]
         0.0
+        >>> sorted(counterfactual_probe(blind, steps, EvidenceConfig(single_template=True), by_target=True)["groups"])
+        ['red cube']
     """
     expert = steps.get(expert_key).float()
     dims = list(position_dims)
     if not dims or max(dims) >= expert.shape[-1] or min(dims) < -expert.shape[-1]:
         raise ValueError(f"position_dims {dims} must index the action's {expert.shape[-1]} dimensions.")
+    if not by_target:
+        return _figures(*_responses(policy, steps, evidence, dims, chunk_key, expert_key))
+    groups = {name: rows for name, rows in sorted(_rows_by_target(steps).items()) if len(rows) >= 2}
+    if not groups:
+        raise ValueError(
+            "by_target=True: no named object has two rows to pair; probe more episodes (each object needs two)."
+        )
+    terms = {name: _responses(policy, steps[torch.tensor(rows)], evidence, dims, chunk_key, expert_key)
+             for name, rows in groups.items()}
+    pooled = _figures(torch.cat([t[0] for t in terms.values()]), torch.cat([t[1] for t in terms.values()]))
+    return {**pooled, "groups": {name: _figures(*t) for name, t in terms.items()}}
+
+
+def _rows_by_target(steps: TensorDictBase) -> dict[str, list[int]]:
+    """Row indices of ``steps`` per named object (the instruction's first query)."""
+    from talker_rl.transforms import InstructionParser
+
+    queries = InstructionParser()(steps.clone()).get(schema.OBJECT_QUERIES_KEY).tolist()
+    rows: dict[str, list[int]] = {}
+    for i, query in enumerate(queries):
+        rows.setdefault(query[0] if isinstance(query, (list, tuple)) else query, []).append(i)
+    return rows
+
+
+def _responses(policy, steps, evidence, dims, chunk_key, expert_key) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(r, e)``: the policy's response to the moved caption and the expert's shift, ``[N, len(dims)]``."""
+    expert = steps.get(expert_key).float()
     factual_td, counter_td = counterfactual_pairs(steps, evidence)
     with set_interaction_type(InteractionType.DETERMINISTIC):
         factual = policy(factual_td).get(chunk_key).float()
         swapped = policy(counter_td).get(chunk_key).float()
+
     def translation(chunk: torch.Tensor) -> torch.Tensor:  # mean over the chunk's steps
         return chunk[..., dims].mean(-2)
 
-    response = translation(swapped) - translation(factual)
-    shift = translation(expert.roll(-1, 0)) - translation(expert)
+    return translation(swapped) - translation(factual), translation(expert.roll(-1, 0)) - translation(expert)
+
+
+def _figures(response: torch.Tensor, shift: torch.Tensor) -> dict:
     energy = float((shift**2).sum())
     if energy == 0:
         raise ValueError("the expert chunks of the probed episodes are all equal: there is no shift to follow.")

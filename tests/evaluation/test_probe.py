@@ -14,6 +14,7 @@ from talker_rl.scripts.collect import CollectConfig, collect
 
 CONFIG = EvidenceConfig(single_template=True)  # "red cube: (x=U, y=V, depth=D)": a toy policy can read it
 CUBE = re.compile(r"red cube: \(x=(-?\d+), y=(-?\d+)")
+ANY_CUBE = re.compile(r"cube: \(x=(-?\d+), y=(-?\d+)")  # "red cube" or "cube"
 GRIPPER = re.compile(r"gripper: \(x=(-?\d+), y=(-?\d+)")
 
 
@@ -27,21 +28,21 @@ def steps(tmp_path_factory):
     return episode_steps(data)
 
 
-def _features(captions) -> torch.Tensor:
+def _features(captions, pattern=CUBE) -> torch.Tensor:
     rows = []
     for text in captions:
-        cube, gripper = CUBE.search(str(text)), GRIPPER.search(str(text))
+        cube, gripper = pattern.search(str(text)), GRIPPER.search(str(text))
         rows.append([float(cube[1]), float(cube[2]), float(gripper[1]), float(gripper[2]), 1.0])
     return torch.tensor(rows)
 
 
-def _trained_follower(steps):
+def _trained_follower(steps, pattern=CUBE):
     """A linear policy fitted (least squares) from the caption's numbers to the expert's first chunk."""
     factual, _ = counterfactual_pairs(steps, CONFIG)
     x = _features(factual.get(schema.CAPTION_KEY).tolist())
     y = steps.get(schema.ACTION_CHUNK_KEY).flatten(1)
     weights = torch.linalg.lstsq(x, y).solution
-    return TensorDictModule(lambda captions: (_features(captions) @ weights).unflatten(-1, (2, 4)),
+    return TensorDictModule(lambda captions: (_features(captions, pattern) @ weights).unflatten(-1, (2, 4)),
                             in_keys=[schema.CAPTION_KEY], out_keys=[schema.ACTION_CHUNK_KEY])
 
 
@@ -62,6 +63,38 @@ def test_a_caption_follower_moves_toward_the_described_location_and_a_blind_poli
                              in_keys=[("observation", "image")], out_keys=[schema.ACTION_CHUNK_KEY])
     result = counterfactual_probe(blind, steps, CONFIG)
     assert result["follow"] == 0.0 and result["response"] == 0.0 and result["toward"] == 0.0
+
+
+def test_by_target_pairs_rows_within_each_named_object(steps):
+    """Rows naming "cube" and "red cube" (the point env's one object, so both are located): without by_target the
+    mix is refused; with it each object's rows are probed on their own and the figures pool their pairs."""
+    mixed = steps.clone()
+    names = ["pick up the red cube", "pick up the cube"] * 6
+    mixed.set(schema.INSTRUCTION_KEY, NonTensorStack(*names))
+    follower = _trained_follower(steps, pattern=ANY_CUBE)
+    with pytest.raises(ValueError, match=r"not in the scene.*by_target=True"):
+        counterfactual_probe(follower, mixed, CONFIG)
+    result = counterfactual_probe(follower, mixed, CONFIG, by_target=True)
+    assert sorted(result["groups"]) == ["cube", "red cube"] and result["pairs"] == 12
+    red_cube_rows, cube_rows = mixed[0::2], mixed[1::2]
+    assert result["groups"]["cube"] == counterfactual_probe(follower, cube_rows, CONFIG)
+    assert result["groups"]["red cube"] == counterfactual_probe(follower, red_cube_rows, CONFIG)
+    # pooled over the pairs: the least-squares slope of all 12, not a mean of the two slopes
+    response, shift = [], []
+    for rows in (cube_rows, red_cube_rows):
+        factual, moved = counterfactual_pairs(rows, CONFIG)
+        chunk = lambda td: follower(td).get(schema.ACTION_CHUNK_KEY)[..., :3].mean(-2)
+        expert = rows.get(schema.ACTION_CHUNK_KEY)[..., :3].mean(-2)
+        response.append(chunk(moved) - chunk(factual))
+        shift.append(expert.roll(-1, 0) - expert)
+    response, shift = torch.cat(response), torch.cat(shift)
+    assert result["follow"] == pytest.approx(float((response * shift).sum() / (shift**2).sum()), rel=1e-6)
+    assert result["toward"] == pytest.approx(float(((response * shift).sum(-1) > 0).float().mean()))
+    assert result["follow"] > 0.5, result
+    lonely = mixed[:3].clone()  # red cube, cube, red cube: only "red cube" has two rows
+    assert sorted(counterfactual_probe(follower, lonely, CONFIG, by_target=True)["groups"]) == ["red cube"]
+    with pytest.raises(ValueError, match=r"no named object has two rows"):
+        counterfactual_probe(follower, mixed[:2], CONFIG, by_target=True)
 
 
 def test_bad_input(steps):
