@@ -1,18 +1,25 @@
 """Cost of the evidence pipeline: env steps/s raw vs wrapped, and per-keyframe cost of each tool.
 
-For each env, the same seeded action sequence is run on the bare env and on
+For each env, the same seeded action sequence is run bare and through
 ``TransformedEnv(env, make_evidence_pipeline(backend="oracle"))`` at the
 default gate (initial frame, gripper change, every 10 steps), side by side in
-one process: env instances with the same seed and actions are stepped in
-alternating blocks of ``--block`` steps (raw, wrapped, and a second raw
-instance as the control), so that load drift on a shared machine hits them
-alike, and each one's mean step time over all blocks is reported. The mean,
-not the median block: two identical raw instances stepped this way differed
-by 5-14 % in their median block (the slow blocks are not spread evenly over
-the instances) and by about 1 % in their means; the control row prints that
-floor. Actions move the end effector randomly and toggle the gripper
-every ``--gripper-every`` steps (a pick-and-place-like schedule: a scripted
-expert changes its gripper a few times per episode, not every step).
+one process, on **one env instance**: the bare env and the wrapped env (its
+``base_env`` is that instance) are stepped in rounds of one block of
+``--block`` steps each (bare, wrapped, and bare again as the control, in a new
+seeded random order every round), each from its own TensorDict, so that load
+drift on a shared machine hits them alike, and each one's mean step time over
+all blocks is reported. One instance and shuffled rounds, because in a fixed
+rotation the roles were not alike: of identical point envs stepped in a fixed
+order, one (the one after the first-created env's block) came out 15-20 %
+slower every time, and on one instance the role stepped second did
+(llvmpipe; ``LP_NUM_THREADS`` 0 or 1 alike); the wrapped env used to be that
+role. The mean, not the median block: the slow blocks are not spread evenly
+over the roles; the control row (the same instance stepped bare again)
+prints the floor. Actions move the end
+effector randomly and toggle the gripper every ``--gripper-every`` steps (a
+pick-and-place-like schedule: a scripted expert changes its gripper a few
+times per episode, not every step); every role steps the same actions, so the
+gripper command does not change between blocks.
 
 Printed per env: raw and wrapped steps/s, the amortised overhead in percent of
 a raw (rendering) step, the keyframe fraction, the mean wall time of a wrapped
@@ -25,6 +32,7 @@ Run: ``python benchmarks/evidence_overhead.py [--envs point lift] [--steps 200] 
 from __future__ import annotations
 
 import argparse
+import random
 import time
 from collections import defaultdict
 
@@ -155,23 +163,24 @@ def main() -> None:
 
     rows = []
     for name in args.envs:
-        # instances with the same seed and actions, stepped in alternating blocks
-        # (ABCABC...): the machine's load drifts, and each round of blocks sees the same load
+        # one instance stepped bare, wrapped and bare again in alternating blocks (ABCABC...): the
+        # machine's load drifts, and each round of blocks sees the same load and the same renderer
         raw_env = make_env(name, args.image_size)
         pipeline = make_evidence_pipeline(backend="oracle", period=args.period)
-        wrapped_env = TransformedEnv(make_env(name, args.image_size), pipeline)
-        control_env = make_env(name, args.image_size)
+        wrapped_env = TransformedEnv(raw_env, pipeline)
         sequence = actions(raw_env, args.steps, args.gripper_every, args.seed)
-        envs = ((raw_env, False), (wrapped_env, True), (control_env, False))
+        envs = ((raw_env, False), (wrapped_env, True), (raw_env, False))
         for env, is_wrapped in envs:
             _Stepper(env, wrapped=is_wrapped).block(sequence[:3])  # warm-up (renderer, caches)
         steppers = [_Stepper(env, wrapped=is_wrapped) for env, is_wrapped in envs]
         wrapped = steppers[1]
         elapsed = [0.0, 0.0, 0.0]
+        rounds = random.Random(args.seed)
         for start in range(0, len(sequence), args.block):
             chunk = sequence[start : start + args.block]
-            for i, stepper in enumerate(steppers):
-                elapsed[i] += stepper.block(chunk)
+            # a new order every round: the role stepped second in a fixed rotation came out slower
+            for i in rounds.sample(range(len(steppers)), len(steppers)):
+                elapsed[i] += steppers[i].block(chunk)
         raw_step, wrapped_step, control_step = (total / len(sequence) for total in elapsed)
         step_times, keyframes, last = wrapped.step_times, wrapped.keyframes, wrapped.td
         # per-transform times in a second, instrumented pass (the timers cost time themselves,
@@ -206,13 +215,12 @@ def main() -> None:
                 ],
             }
         )
-        wrapped_env.close()
-        raw_env.close()
-        control_env.close()
+        wrapped_env.close()  # closes raw_env, its base
 
     print(f"\nEvidence pipeline overhead ({args.steps} steps, {args.image_size} px, oracle tools, "
           f"gate period {args.period}, gripper toggled every {args.gripper_every} steps; "
-          f"mean over alternating {args.block}-step blocks; control: a second raw instance)\n")
+          f"mean over alternating {args.block}-step blocks on one env instance; control: the same instance "
+          f"stepped bare again)\n")
     header = f"{'env':<7}{'raw steps/s':>12}{'wrapped':>10}{'overhead':>10}{'control':>9}{'keyframes':>11}{'raw ms':>9}{'kf ms':>9}{'other ms':>10}"
     print(header)
     print("-" * len(header))
