@@ -22,6 +22,10 @@ episodes shorter than ``S + 1`` are left out): later steps probe the policy on i
 moved. The expert's shift is still the next episode's chunk minus this one's at the same step, so it stands for the
 direction toward the described place only while the grippers of the two episodes are near each other (early steps).
 With more than one step the output is ``{"steps": {"S": result, ...}}``.
+
+``--direction object``: compare the response with the named object's world displacement to the paired episode
+(``counterfactual_probe(..., direction="object")``: the place the moved caption describes, at any step) instead of
+the expert's shift; ``toward`` is the figure to read (``follow`` is then in action units per metre).
 """
 from __future__ import annotations
 
@@ -39,6 +43,8 @@ def main() -> None:
     parser.add_argument("--occlude-fill", choices=["median", "interpolate"], default="median")
     parser.add_argument("--by-target", action="store_true", help="probe the demos of each named object apart")
     parser.add_argument("--steps", type=int, nargs="+", default=[0], help="the demo steps probed (default 0)")
+    parser.add_argument("--direction", choices=["expert", "object"], default="expert",
+                        help="compare with the expert's shift (default) or the named object's displacement")
     args = parser.parse_args()
 
     import torch
@@ -71,7 +77,7 @@ def probe(policy, steps, annotation, args) -> dict:
         hidden = OccludeTarget(1.0, margin=args.occlude_margin, fill=args.occlude_fill)(InstructionParser()(steps.clone()))
         steps.set(schema.IMAGE_KEY, hidden.get(schema.IMAGE_KEY))
 
-    result = counterfactual_probe(policy, steps, annotation, by_target=args.by_target)
+    result = counterfactual_probe(policy, steps, annotation, by_target=args.by_target, direction=args.direction)
     if args.by_target:
         return {**_rounded(result), "groups": {name: _rounded(group) for name, group in result["groups"].items()}}
     return _rounded(result)

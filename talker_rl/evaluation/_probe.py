@@ -22,6 +22,11 @@ Figures (``counterfactual_probe``'s result):
     ``response``: mean ``|r_i|``; ``expert_shift``: mean ``|e_i|`` (action units).
     ``pairs``: observations probed.
 
+``direction="object"`` compares ``r_i`` with the place the moved caption describes instead of the
+expert's shift: ``d_i = p_j - p_i``, the named object's world position in episode ``j`` minus in
+episode ``i`` (for translation actions along the world axes): it holds at any step, where the
+expert's shift stands for it only while the two grippers are near each other.
+
 Where the episodes name different objects, ``counterfactual_probe(..., by_target=True)`` pairs each
 row with the next row naming the same object (a location of another object would describe an object
 that is not in the scene).
@@ -138,9 +143,11 @@ def counterfactual_probe(
     evidence,
     *,
     by_target: bool = False,
+    direction: str = "expert",
     position_dims: Sequence[int] = (0, 1, 2),
     chunk_key=schema.ACTION_CHUNK_KEY,
     expert_key=schema.ACTION_CHUNK_KEY,
+    object_pos_key=schema.OBJECT_POS_KEY,
 ) -> dict:
     """Measure how far the policy's first action chunk follows a counterfactual caption (module docstring).
 
@@ -159,17 +166,29 @@ def counterfactual_probe(
             an object that is not in the scene). The figures are then over all pairs of all groups (``follow``
             the least-squares slope over all of them), and ``"groups"`` holds each group's own figures.
             Default False (every row paired with the next row; mixed targets raise).
+        direction: what the response is compared with. ``"expert"`` (default): the expert's shift
+            ``e_i`` (module docstring), a proxy for where a caption-follower should go that holds while
+            the two episodes' grippers are near each other (the first steps). ``"object"``: the
+            described displacement itself, ``d_i = p_j - p_i``, the named object's world position
+            (slot 0 of ``object_pos_key``) in the paired episode minus in this one: the place the moved
+            caption describes, at any step. The position dims must then move the grip site along the
+            world axes (robosuite's OSC, the point env); ``follow`` is in action units per metre and
+            ``toward`` (scale-free) is the figure to read; ``"object_shift"`` (mean ``|d_i|``, metres)
+            replaces ``"expert_shift"``.
         position_dims: action dimensions compared (the translation; robosuite's OSC: 0, 1, 2).
         chunk_key, expert_key: where the policy writes its chunk and where the rows hold the expert's.
+        object_pos_key: the objects' world positions ``[N, K, 3]`` (``direction="object"``).
 
     Returns:
-        ``{"pairs", "follow", "toward", "response", "expert_shift"}`` (module docstring), with
-        ``"groups": {object name: figures}`` when ``by_target``.
+        ``{"pairs", "follow", "toward", "response", "expert_shift" | "object_shift"}`` (module
+        docstring), with ``"groups": {object name: figures}`` when ``by_target``.
 
     Raises:
         ValueError: see :func:`counterfactual_pairs`; when the expert chunks
             are all equal (no shift to follow), a position dimension is
-            outside the action, or (``by_target``) no named object has two rows.
+            outside the action, ``direction`` is unknown, ``direction="object"``
+            has not three position dims, or (``by_target``) no named object has two rows.
+        KeyError: ``direction="object"`` on rows without ``object_pos_key``.
 
     Examples:
         >>> import tempfile
@@ -197,17 +216,31 @@ def counterfactual_probe(
     dims = list(position_dims)
     if not dims or max(dims) >= expert.shape[-1] or min(dims) < -expert.shape[-1]:
         raise ValueError(f"position_dims {dims} must index the action's {expert.shape[-1]} dimensions.")
+    if direction not in ("expert", "object"):
+        raise ValueError(f"Unknown direction {direction!r}. Available: ['expert', 'object'].")
+    if direction == "object":
+        if len(dims) != 3:
+            raise ValueError(
+                f"direction='object' compares the response with a 3-D world displacement: position_dims must "
+                f"name the three translation dims, got {dims}."
+            )
+        if steps.get(object_pos_key, None) is None:
+            raise KeyError(
+                f"counterfactual_probe(direction='object'): the rows have no {object_pos_key!r} (the objects' "
+                "world positions); probe demos recorded with privileged object positions, or use direction='expert'."
+            )
+    keys = (direction, chunk_key, expert_key, object_pos_key)
     if not by_target:
-        return _figures(*_responses(policy, steps, evidence, dims, chunk_key, expert_key))
+        return _figures(*_responses(policy, steps, evidence, dims, *keys), direction)
     groups = {name: rows for name, rows in sorted(_rows_by_target(steps).items()) if len(rows) >= 2}
     if not groups:
         raise ValueError(
             "by_target=True: no named object has two rows to pair; probe more episodes (each object needs two)."
         )
-    terms = {name: _responses(policy, steps[torch.tensor(rows)], evidence, dims, chunk_key, expert_key)
+    terms = {name: _responses(policy, steps[torch.tensor(rows)], evidence, dims, *keys)
              for name, rows in groups.items()}
-    pooled = _figures(torch.cat([t[0] for t in terms.values()]), torch.cat([t[1] for t in terms.values()]))
-    return {**pooled, "groups": {name: _figures(*t) for name, t in terms.items()}}
+    pooled = _figures(torch.cat([t[0] for t in terms.values()]), torch.cat([t[1] for t in terms.values()]), direction)
+    return {**pooled, "groups": {name: _figures(*t, direction) for name, t in terms.items()}}
 
 
 def _rows_by_target(steps: TensorDictBase) -> dict[str, list[int]]:
@@ -221,8 +254,9 @@ def _rows_by_target(steps: TensorDictBase) -> dict[str, list[int]]:
     return rows
 
 
-def _responses(policy, steps, evidence, dims, chunk_key, expert_key) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(r, e)``: the policy's response to the moved caption and the expert's shift, ``[N, len(dims)]``."""
+def _responses(policy, steps, evidence, dims, direction, chunk_key, expert_key, object_pos_key):
+    """``(r, e)``: the policy's response to the moved caption and the direction it is compared with (the
+    expert's shift, or the named object's displacement), ``[N, len(dims)]`` each."""
     expert = steps.get(expert_key).float()
     factual_td, counter_td = counterfactual_pairs(steps, evidence)
     with set_interaction_type(InteractionType.DETERMINISTIC):
@@ -232,18 +266,23 @@ def _responses(policy, steps, evidence, dims, chunk_key, expert_key) -> tuple[to
     def translation(chunk: torch.Tensor) -> torch.Tensor:  # mean over the chunk's steps
         return chunk[..., dims].mean(-2)
 
-    return translation(swapped) - translation(factual), translation(expert.roll(-1, 0)) - translation(expert)
+    response = translation(swapped) - translation(factual)
+    if direction == "object":
+        target = steps.get(object_pos_key).float()[:, 0, :3]  # slot 0: the named object
+        return response, target.roll(-1, 0) - target
+    return response, translation(expert.roll(-1, 0)) - translation(expert)
 
 
-def _figures(response: torch.Tensor, shift: torch.Tensor) -> dict:
+def _figures(response: torch.Tensor, shift: torch.Tensor, direction: str = "expert") -> dict:
     energy = float((shift**2).sum())
     if energy == 0:
-        raise ValueError("the expert chunks of the probed episodes are all equal: there is no shift to follow.")
+        what = "expert chunks" if direction == "expert" else "named objects' positions"
+        raise ValueError(f"the {what} of the probed episodes are all equal: there is no shift to follow.")
     dot = (response * shift).sum(-1)
     return {
         "pairs": int(response.shape[0]),
         "follow": float(dot.sum()) / energy,
         "toward": float((dot > 0).float().mean()),
         "response": float(response.norm(dim=-1).mean()),
-        "expert_shift": float(shift.norm(dim=-1).mean()),
+        f"{direction}_shift": float(shift.norm(dim=-1).mean()),
     }

@@ -65,6 +65,31 @@ def test_a_caption_follower_moves_toward_the_described_location_and_a_blind_poli
     assert result["follow"] == 0.0 and result["response"] == 0.0 and result["toward"] == 0.0
 
 
+def test_object_direction_compares_with_the_described_displacement(steps):
+    """direction="object": the response against the cube's world displacement to the paired episode."""
+    follower = _trained_follower(steps)
+    result = counterfactual_probe(follower, steps, CONFIG, direction="object")
+    factual, moved = counterfactual_pairs(steps, CONFIG)
+    chunk = lambda td: follower(td).get(schema.ACTION_CHUNK_KEY)[..., :3].mean(-2)
+    response = chunk(moved) - chunk(factual)
+    cube = steps.get(schema.OBJECT_POS_KEY)[:, 0]
+    shift = cube.roll(-1, 0) - cube  # where the moved caption puts the cube, minus where it is
+    assert result["follow"] == pytest.approx(float((response * shift).sum() / (shift**2).sum()), rel=1e-5)
+    assert result["object_shift"] == pytest.approx(float(shift.norm(dim=-1).mean()), rel=1e-6)
+    assert "expert_shift" not in result and result["toward"] >= 0.9, result
+    blind_weights = steps.get(schema.ACTION_CHUNK_KEY).mean(0)
+    blind = TensorDictModule(lambda image: blind_weights.expand(image.shape[0], 2, 4),
+                             in_keys=[("observation", "image")], out_keys=[schema.ACTION_CHUNK_KEY])
+    blind_result = counterfactual_probe(blind, steps, CONFIG, direction="object")
+    assert blind_result["follow"] == 0.0 and blind_result["toward"] == 0.0
+    with pytest.raises(ValueError, match=r"Unknown direction 'world'"):
+        counterfactual_probe(follower, steps, CONFIG, direction="world")
+    with pytest.raises(ValueError, match=r"position_dims must name the three translation dims, got \[0, 1\]"):
+        counterfactual_probe(follower, steps, CONFIG, direction="object", position_dims=[0, 1])
+    with pytest.raises(KeyError, match=r"the rows have no \('privileged', 'object_pos'\)"):
+        counterfactual_probe(follower, steps.exclude(schema.OBJECT_POS_KEY), CONFIG, direction="object")
+
+
 def test_by_target_pairs_rows_within_each_named_object(steps):
     """Rows naming "cube" and "red cube" (the point env's one object, so both are located): without by_target the
     mix is refused; with it each object's rows are probed on their own and the figures pool their pairs."""
