@@ -82,6 +82,8 @@ class EvidenceConfig:
     """Gaussian noise (sigma, pixels) on the located objects' centroids (robustness studies)"""
     noise_score_decay_px: float | None = None
     """with centroid noise: multiply the score by exp(-abs(noise) / this), so that the cascade's VLM fallback can fire; empty: scores unchanged"""
+    redirect_target: int = 0
+    """a test-time counterfactual: K >= 1 points the tools at the scene's object slot K instead of the named object (RedirectTarget), so the caption describes another object as the target; 0: off"""
 
     def __post_init__(self) -> None:
         from talker_rl.transforms import GATING_SCHEDULES
@@ -123,6 +125,11 @@ class EvidenceConfig:
             raise ValueError(f"decision_every must be >= 1 (the policy's chunk length), got {self.decision_every}.")
         if self.period < 0:
             raise ValueError(f"period must be >= 0 (0 = no periodic keyframes), got {self.period}.")
+        if isinstance(self.redirect_target, bool) or not isinstance(self.redirect_target, int) or self.redirect_target < 0:
+            raise ValueError(
+                f"redirect_target must be an int >= 0 (0: off; K: the tools look for the scene's object slot K), got "
+                f"{self.redirect_target!r}."
+            )
         if not 0.0 <= self.detector_dropout <= 1.0:
             raise ValueError(f"detector_dropout must be in [0, 1], got {self.detector_dropout}.")
         if not 0.0 <= self.vlm_describe_prob <= 1.0:
@@ -216,6 +223,11 @@ def build_evidence(config: EvidenceConfig | dict, *, time_dim: int | None = None
         time_dim=time_dim,
         traj_key=traj_key,
     )
+    if config.redirect_target:
+        from talker_rl.transforms import InstructionParser, RedirectTarget
+
+        parser = next(i for i, t in enumerate(pipeline) if isinstance(t, InstructionParser))
+        pipeline.insert(parser + 1, RedirectTarget(config.redirect_target))  # before the tools read the queries
     engine = CaptionEngine(
         seed=config.seed,
         pool_size=config.pool_size,

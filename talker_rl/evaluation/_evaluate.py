@@ -69,7 +69,8 @@ __all__ = ["evaluate", "caption_mode", "EVIDENCE_OVERRIDABLE", "override_evidenc
 #: decision_every, non_keyframe) define what the policy was trained to read.
 EVIDENCE_OVERRIDABLE = ("detector_dropout", "centroid_noise_px", "noise_score_decay_px", "cascade",
                         "detector_threshold", "vlm_describe_prob", "single_template", "caption_modality",
-                        "caption_frame", "caption_max_verbosity", "pool_size", "invalid", "schedule", "period")
+                        "caption_frame", "caption_max_verbosity", "pool_size", "invalid", "schedule", "period",
+                        "redirect_target")
 
 
 def override_evidence(record: Mapping[str, Any], overrides: Mapping[str, Any] | None) -> dict:

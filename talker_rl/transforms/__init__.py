@@ -18,7 +18,7 @@ from talker_rl.transforms._depth import DepthEstimation, DepthSampling, sample_p
 from talker_rl.transforms._detection import ObjectDetection, ToolCascade, VLMLocator
 from talker_rl.transforms._gating import GATING_SCHEDULES, KeyframeGate
 from talker_rl.transforms._geometry import GripperProjection, project_to_pixels
-from talker_rl.transforms._language import InstructionParser
+from talker_rl.transforms._language import InstructionParser, RedirectTarget
 from talker_rl.transforms._pipeline import make_evidence_pipeline
 from talker_rl.transforms._relations import (
     RELATION_ABOVE,
@@ -46,6 +46,7 @@ __all__ = [
     "EpisodeSeed",
     "KeyframeGate",
     "InstructionParser",
+    "RedirectTarget",
     "GripperProjection",
     "DepthEstimation",
     "DepthSampling",

@@ -27,7 +27,7 @@ from talker_rl.transforms._base import (
 )
 from talker_rl.schema import OBJECT_QUERIES_KEY
 
-__all__ = ["InstructionParser"]
+__all__ = ["InstructionParser", "RedirectTarget"]
 
 
 class InstructionParser(Transform):
@@ -145,6 +145,91 @@ class InstructionParser(Transform):
                     return _store(next_tensordict, (self.queries_key, self.mask_key), (queries, mask))
                 return _set_many(next_tensordict, ((self.queries_key, queries), (self.mask_key, mask)))
         return self._call(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+
+class RedirectTarget(Transform):
+    """Points the evidence tools at another object of the scene than the one the instruction names.
+
+    A test-time counterfactual for policies that read their evidence: the
+    query slot 0 (the instruction's target, written by
+    :class:`InstructionParser`) becomes the name of the scene object in slot
+    ``slot`` of ``"object_names"``, so the tools locate that object and the
+    caption describes it as the target, while the instruction the policy reads
+    is unchanged (where the other object is queried too, in a later slot, the
+    two swap). A policy that acts on the caption's location then goes for
+    the other object (``first_grasp_slot == slot`` in ``talker-rl eval``'s
+    rows); one that ignores it does not. Put it right after the parser
+    (:func:`~talker_rl.data.build_evidence` does, for ``EvidenceConfig(redirect_target=slot)``).
+    Rows are independent; nothing is carried between steps.
+
+    Args:
+        slot (int): the object slot (``>= 1``: slot 0 is the named object itself) whose name replaces
+            the target query.
+
+    Keyword Args:
+        queries_key (NestedKey): the query slots. Default ``"object_queries"``.
+        names_key (NestedKey): the scene's object names, one str per slot. Default ``"object_names"``.
+
+    Raises:
+        TypeError: for a ``slot`` that is not an int.
+        ValueError: for ``slot < 1``, or a row whose scene has no object in ``slot``.
+        KeyError: when the queries or the object names are missing (naming the transform and the key).
+
+    Examples:
+        >>> from tensordict import NonTensorStack, TensorDict
+        >>> td = TensorDict({"language_instruction": NonTensorStack("put the red cube on the white plate"),
+        ...                  "object_names": NonTensorStack(["red cube", "white plate", "green cube"])},
+        ...                 batch_size=[1])
+        >>> RedirectTarget(2)(InstructionParser(max_objects=2)(td.clone())).get("object_queries").tolist()
+        [['green cube', 'white plate']]
+        >>> RedirectTarget(1)(InstructionParser(max_objects=2)(td.clone())).get("object_queries").tolist()
+        [['white plate', 'red cube']]
+    """
+
+    def __init__(
+        self,
+        slot: int,
+        *,
+        queries_key: NestedKey = OBJECT_QUERIES_KEY,
+        names_key: NestedKey = schema.OBJECT_NAMES_KEY,
+    ) -> None:
+        if isinstance(slot, bool) or not isinstance(slot, int):
+            raise TypeError(f"slot must be an int (an object slot of the scene), got {type(slot).__name__} ({slot!r}).")
+        if slot < 1:
+            raise ValueError(
+                f"slot must be >= 1 (slot 0 is the object the instruction names: redirecting to it changes nothing), "
+                f"got {slot}."
+            )
+        super().__init__(in_keys=[queries_key, names_key], out_keys=[queries_key])
+        self.slot = slot
+        self.queries_key = queries_key
+        self.names_key = names_key
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        batch_shape = next_tensordict.batch_size
+        queries = _flat_strings(_require(self, next_tensordict, self.queries_key, "queries_key"), batch_shape)
+        names = _flat_strings(_require(self, next_tensordict, self.names_key, "names_key"), batch_shape)
+        rows = []
+        for i, (row_queries, row_names) in enumerate(zip(queries, names)):
+            row_names = [row_names] if isinstance(row_names, str) else list(row_names)
+            if self.slot >= len(row_names) or not row_names[self.slot]:
+                raise ValueError(
+                    f"RedirectTarget: row {i} has no object in slot {self.slot} (its objects: {row_names}). "
+                    f"Pass a slot in [1, {len(row_names) - 1}]."
+                )
+            row_queries = [row_queries] if isinstance(row_queries, str) else list(row_queries)
+            other = row_names[self.slot]
+            if other in row_queries[1:]:  # already queried: the two swap (a name twice has no unambiguous mention)
+                row_queries[row_queries.index(other, 1)] = row_queries[0]
+            rows.append([other, *row_queries[1:]])
+        next_tensordict.set(self.queries_key, _string_stack(rows, batch_shape))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)

@@ -98,12 +98,13 @@ def test_schedule_and_centroid_noise_reach_the_pipeline(demos, tmp_path):
 def test_records_without_the_new_fields_load_with_their_defaults(tmp_path):
     old = {k: v for k, v in EvidenceConfig(period=4).to_dict().items()
            if k not in ("schedule", "centroid_noise_px", "noise_score_decay_px", "caption_modality", "caption_frame",
-                        "caption_max_verbosity")}
+                        "caption_max_verbosity", "redirect_target")}
     (tmp_path / ANNOTATION_FILE).write_text(json.dumps(old))
     loaded = read_annotation(tmp_path)
     assert loaded == EvidenceConfig(period=4)
     assert (loaded.schedule, loaded.centroid_noise_px, loaded.noise_score_decay_px) == (None, 0.0, None)
     assert (loaded.caption_modality, loaded.caption_frame, loaded.caption_max_verbosity) == ("any", "any", 4)
+    assert loaded.redirect_target == 0
 
 
 def _lift_like_tuple():
