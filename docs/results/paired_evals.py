@@ -8,7 +8,8 @@ the ``i``-th cell of ``--a`` is paired with the ``i``-th of ``--b`` (one trainin
 by episode seed. Prints per pair and pooled: successes, both / only A / only B / neither, and the exact
 two-sided McNemar p-value of the pooled discordant episodes. ``--outcome first_grasp_target`` pairs another
 binary outcome instead of ``success``: whether the episode's first grasp went for the named object
-(``first_grasp_slot == 0`` in results.json).
+(``first_grasp_slot == 0`` in results.json); ``--outcome first_grasp_slot=K`` whether it went for object slot ``K``
+(e.g. the object a redirected caption describes: ``--evidence-override redirect_target=K``).
 """
 from __future__ import annotations
 
@@ -22,10 +23,11 @@ def outcomes(cell: str, outcome: str = "success") -> dict[int, bool]:
     """``{episode seed: outcome}`` of an eval cell folder (its ``out/results.json``)."""
     results = json.loads((Path(cell) / "out" / "results.json").read_text())
     episodes = results["episodes"] if isinstance(results, dict) else results
-    if outcome == "first_grasp_target":
+    if outcome == "first_grasp_target" or outcome.startswith("first_grasp_slot="):
+        slot = 0 if outcome == "first_grasp_target" else int(outcome.split("=", 1)[1])
         if any("first_grasp_slot" not in e for e in episodes):
             raise SystemExit(f"{cell}'s results.json has no first_grasp_slot (evaluated before the field existed).")
-        return {int(e["seed"]): e["first_grasp_slot"] == 0 for e in episodes}
+        return {int(e["seed"]): e["first_grasp_slot"] == slot for e in episodes}
     return {int(e["seed"]): bool(e["success"]) for e in episodes}
 
 
@@ -38,9 +40,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--a", nargs="+", required=True)
     parser.add_argument("--b", nargs="+", required=True)
-    parser.add_argument("--outcome", choices=["success", "first_grasp_target"], default="success")
+    parser.add_argument("--outcome", default="success",
+                        help="success (default), first_grasp_target, or first_grasp_slot=K")
     parser.add_argument("--json", default=None, help="write the table here")
     args = parser.parse_args()
+    if args.outcome not in ("success", "first_grasp_target") and not (
+        args.outcome.startswith("first_grasp_slot=") and args.outcome.split("=", 1)[1].isdigit()
+    ):
+        raise SystemExit(f"Unknown --outcome {args.outcome!r}: success, first_grasp_target or first_grasp_slot=K.")
     if len(args.a) != len(args.b):
         raise SystemExit(f"--a has {len(args.a)} cells and --b {len(args.b)}: pair them one to one.")
     rows, pooled = [], [0, 0, 0, 0]
