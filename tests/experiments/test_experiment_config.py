@@ -152,7 +152,8 @@ def test_cost_estimate_from_unit_costs():
 
 
 @pytest.mark.parametrize("name", ["main_table", "data_efficiency", "supervision", "gating", "robustness",
-                                  "robustness_noise", "diversity", "pick_place_named_occlude_eval"])
+                                  "robustness_noise", "diversity", "pick_place_named_occlude_eval",
+                                  "pick_place_named_redirect_eval"])
 def test_shipped_configs_load(name):
     config = load_experiment(REPO / "experiments" / f"{name}.toml")
     assert config.name == name and config.results == "docs/results"
@@ -183,6 +184,13 @@ def test_shipped_configs_load(name):
         assert sorted(c.labels["eval_variant"] for c in occluded) == (
             ["occlude_target=true"] * 2 + ["occlude_target=true,occlude_fill=interpolate"] * 2)
         assert all(("--occlude-fill interpolate" in c.command) == ("fill" in c.labels["eval_variant"]) for c in occluded)
+    if name == "pick_place_named_redirect_eval":  # the plain In-Context cell reused, one redirected evaluation
+        plain = {c.id for c in plan_cells(load_experiment(REPO / "experiments" / "pick_place_named_target.toml"))}
+        evals = [c for c in cells if c.stage == "eval"]
+        assert len(evals) == 2 and {c.labels["method"] for c in evals} == {"in_context"}
+        (redirected,) = [c for c in evals if c.id not in plain]
+        assert redirected.evidence_overrides == {"redirect_target": 2}
+        assert redirected.command.endswith("--evidence-override redirect_target=2")
     if name == "robustness_noise":  # 3 cascades x 4 noise levels per In-Context policy, one BC evaluation
         evals = [c for c in cells if c.stage == "eval" and c.labels["task"] == "robosuite:Lift"]
         noise = sorted({c.evidence_overrides.get("centroid_noise_px", 0.0) for c in evals})
