@@ -163,7 +163,9 @@ class RedirectTarget(Transform):
     the other object (``first_grasp_slot == slot`` in ``talker-rl eval``'s
     rows); one that ignores it does not. Put it right after the parser
     (:func:`~talker_rl.data.build_evidence` does, for ``EvidenceConfig(redirect_target=slot)``).
-    Rows are independent; nothing is carried between steps.
+    Rows are independent; nothing is carried between steps. Applied twice it
+    gives the same queries (on an env step the parser carries the previous
+    step's queries, already redirected, when the instruction is unchanged).
 
     Args:
         slot (int): the object slot (``>= 1``: slot 0 is the named object itself) whose name replaces
@@ -218,7 +220,8 @@ class RedirectTarget(Transform):
             if self.slot >= len(row_names) or not row_names[self.slot]:
                 raise ValueError(
                     f"RedirectTarget: row {i} has no object in slot {self.slot} (its objects: {row_names}). "
-                    f"Pass a slot in [1, {len(row_names) - 1}]."
+                    + (f"Pass a slot in [1, {len(row_names) - 1}]." if len(row_names) > 1 else
+                       "Its scene holds the named object only: there is no other object to redirect to.")
                 )
             row_queries = [row_queries] if isinstance(row_queries, str) else list(row_queries)
             other = row_names[self.slot]

@@ -54,6 +54,12 @@ def test_build_evidence_locates_the_other_object_as_the_target():
     assert green in caption  # at the pixel and depth the plain evidence measured for it
     # what the policy is told is unchanged
     assert a.get(schema.INSTRUCTION_KEY).data == b.get(schema.INSTRUCTION_KEY).data
+    # along a rollout: the parser carries the previous step's (redirected) queries, redirected again alike
+    rollout = lied.rollout(4, break_when_any_done=False)
+    for queries in rollout.get(("next", OBJECT_QUERIES_KEY)).tolist():
+        assert queries[:3] == ["green cube", "white plate", "red cube"]
+    redirected = RedirectTarget(2)(b.clone()).get(OBJECT_QUERIES_KEY).tolist()
+    assert redirected == b.get(OBJECT_QUERIES_KEY).tolist()  # idempotent
     names = [type(t).__name__ for t in build_evidence(EvidenceConfig(redirect_target=2))]
     assert names[names.index("InstructionParser") + 1] == "RedirectTarget"
     assert "RedirectTarget" not in [type(t).__name__ for t in build_evidence(EvidenceConfig())]
@@ -65,8 +71,12 @@ def test_bad_input():
     with pytest.raises(ValueError, match=r"slot must be >= 1 .*got 0"):
         RedirectTarget(0)
     parsed = InstructionParser(max_objects=2)(_td("lift the red cube", ["red cube"]))
-    with pytest.raises(ValueError, match=r"row 0 has no object in slot 3 \(its objects: \['red cube'\]\)"):
+    with pytest.raises(ValueError, match=r"row 0 has no object in slot 3 \(its objects: \['red cube'\]\)\. Its scene "
+                                         r"holds the named object only"):
         RedirectTarget(3)(parsed)
+    two = InstructionParser(max_objects=2)(_td("lift the red cube", ["red cube", "plate"]))
+    with pytest.raises(ValueError, match=r"no object in slot 2 .*Pass a slot in \[1, 1\]"):
+        RedirectTarget(2)(two)
     with pytest.raises(KeyError, match=r"RedirectTarget: required key 'object_queries'"):
         RedirectTarget(1)(_td("lift the red cube", ["red cube", "plate"]))
     with pytest.raises(ValueError, match=r"redirect_target must be an int >= 0 .*got -1"):
